@@ -35,19 +35,24 @@ from server.harness.scenario_setup import moves, start_configuration
 EXIT_COLLISION = 1
 
 
-def _table3_oracle(cell_path: Path, step_s: float) -> tuple[str, OracleResult]:
+def _table3_oracle(
+    cell_path: Path, step_s: float, position_only: bool = False
+) -> tuple[str, OracleResult]:
     config = load_cell(cell_path)
     cell = CellModel(config)
     arms = [a.name for a in config.arms[:2]]
     programs = {a: moves(a, table3_program(a)) for a in arms}
     q_start = {a: start_configuration(cell, a, table3_program(a)[0][1]) for a in arms}
-    return "table3", oracle_for_programs(cell, programs, q_start, step_s=step_s)
+    return "table3", oracle_for_programs(
+        cell, programs, q_start, step_s=step_s, position_only=position_only
+    )
 
 
-def format_schedule(name: str, res: OracleResult) -> str:
+def format_schedule(name: str, res: OracleResult, untimed: bool = False) -> str:
     """Human-readable oracle result: makespans and each arm's release schedule."""
+    kind = "untimed oracle (no timing bets)" if untimed else "oracle"
     lines = [
-        f"oracle for {name!r} (step {res.step_s:g} s, exact on that grid): "
+        f"{kind} for {name!r} (step {res.step_s:g} s, exact on that grid): "
         f"T_oracle = {res.makespan_s:.2f} s, without conflicts {res.makespan_free_s:.2f} s "
         f"({res.states} states, {res.wall_s:.2f} s)",
     ]
@@ -64,18 +69,19 @@ def run_oracle(args: argparse.Namespace) -> int:
     """``cospace bench oracle``: exit code."""
     try:
         if args.file is None:
-            name, res = _table3_oracle(args.cell, args.step)
+            name, res = _table3_oracle(args.cell, args.step, args.untimed)
         else:
             sc = load_scenario(args.file)
-            name, res = sc.name, scenario_oracle(prepare(sc, args.file), args.step)
+            prep = prepare(sc, args.file)
+            name, res = sc.name, scenario_oracle(prep, args.step, position_only=args.untimed)
     except (CellFileError, ScenarioFileError, ScenarioError, OracleError, PathError) as err:
         print(f"cospace bench oracle: {err}", file=sys.stderr)
         return EXIT_BAD_CELL
     if args.json:
-        out: dict[str, Any] = {"name": name, **res.to_dict()}
+        out: dict[str, Any] = {"name": name, "untimed": args.untimed, **res.to_dict()}
         print(json.dumps(out))
     else:
-        print(format_schedule(name, res))
+        print(format_schedule(name, res, args.untimed))
     return EXIT_OK
 
 
@@ -88,7 +94,8 @@ def format_entry(entry: dict[str, Any]) -> str:
     lines = [
         f"scenario {entry['name']!r} ({'with' if entry['priority'] else 'without'} work priority)",
         f"  T1 (none) = {f(entry['T1'])} s, T2 (interlock) = {f(entry['T2'])} s, "
-        f"T_oracle = {f(entry['T_oracle'])} s",
+        f"T_oracle = {f(entry['T_oracle'])} s, without timing bets "
+        f"T_oracle_untimed = {f(entry.get('T_oracle_untimed'))} s",
         f"  {'method':12}{'T s':>9}{'Q':>8}{'collisions':>12}",
     ]
     for m, v in entry["methods"].items():
@@ -150,6 +157,12 @@ def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         default=DEFAULT_STEP_S,
         metavar="S",
         help=f"time step of the search, s (default {DEFAULT_STEP_S})",
+    )
+    o.add_argument(
+        "--untimed",
+        action="store_true",
+        help="the optimum without timing bets: a command starts only once its whole sweep is "
+        "clear of everything the other arm still holds",
     )
     o.add_argument("--json", action="store_true", help="print one JSON object")
     o.set_defaults(func=run_oracle)

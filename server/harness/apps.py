@@ -3,13 +3,17 @@
 For each case (Table 3 run twice on the paper cell, named ``table3``, and each scenario file of
 ``deploy/scenarios/``) it runs, in the lockstep simulator with MuJoCo ground truth, method
 ``none`` (T1), ``interlock`` (method 1, T2), ``allocation`` (the paper's method 2, T3) and every
-improved method, plus the offline optimum (:mod:`server.harness.oracle`, ``T_oracle``).  Per
+improved method, plus the offline optimum (:mod:`server.harness.oracle`, ``T_oracle``) and
+the optimum without timing bets (``T_oracle_untimed``: each command released whole, only once its
+sweep is disjoint from everything the other arm still holds; the best a planner can do that
+knows where the other arm is but not when it will be elsewhere, without splitting motions).  Per
 method it reports the makespan ``T`` (s), the paper's formula (1)
 ``Q = ((T2 - T1) - (T - T1)) / (T2 - T1)``, ground-truth collisions, minimum clearance (mm),
 waiting-position and step-aside counts; over the eight scenarios (not Table 3) the mean Q per
 method.  The output of :func:`run_apps`::
 
-    {"scenarios": [{"name", "priority", "T1", "T2", "T3", "T_oracle",
+    {"scenarios": [{"name", "priority", "T1", "T2", "T3", "T_oracle", "T_oracle_untimed",
+                    "timing_gap_s",
                     "methods": {METHOD: {"T", "Q", "collisions", "min_clearance_mm",
                                          "waiting_positions", "step_asides", ...}}}],
      "mean_Q": {METHOD: ...}, "best": METHOD, "targets": {...}, "wall_s": ...}
@@ -161,16 +165,30 @@ def run_method(name: str, method: str) -> RunResult:
     )
 
 
-def run_oracle(name: str, step_s: float = DEFAULT_STEP_S) -> OracleResult:
-    """The offline optimum of case ``name``."""
+def run_oracle(
+    name: str, step_s: float = DEFAULT_STEP_S, *, position_only: bool = False
+) -> OracleResult:
+    """The offline optimum of case ``name`` (``position_only``: without timing bets)."""
     case = load_case(name)
-    return oracle_for_programs(case.cell, case.programs, case.q_start, case.start_times, step_s)
+    return oracle_for_programs(
+        case.cell,
+        case.programs,
+        case.q_start,
+        case.start_times,
+        step_s,
+        position_only=position_only,
+    )
+
+
+ORACLE_JOBS = ("oracle", "oracle_untimed")
+"""The two oracles of every case: with timing bets (``T_oracle``) and without them
+(``T_oracle_untimed``)."""
 
 
 def _job(task: tuple[str, str, float]) -> tuple[str, str, RunResult | OracleResult]:
     name, what, step_s = task
-    if what == "oracle":
-        return name, what, run_oracle(name, step_s)
+    if what in ORACLE_JOBS:
+        return name, what, run_oracle(name, step_s, position_only=what == "oracle_untimed")
     return name, what, run_method(name, what)
 
 
@@ -179,14 +197,23 @@ def _r(v: float, nd: int = 3) -> float | None:
 
 
 def summarise_case(
-    name: str, results: dict[str, RunResult], orc: OracleResult | None
+    name: str,
+    results: dict[str, RunResult],
+    orc: OracleResult | None,
+    untimed: OracleResult | None = None,
 ) -> dict[str, Any]:
-    """The ``bench apps`` entry of one case from its runs (by method) and its oracle."""
+    """The ``bench apps`` entry of one case from its runs (by method) and its oracles.
+
+    ``untimed`` is the optimum without timing bets (:func:`server.harness.oracle.solve` with
+    ``position_only``); ``timing_gap_s`` is how much of the way down to ``T_oracle`` only timing
+    knowledge can go on these fixed paths: ``T_oracle_untimed - T_oracle``.
+    """
     case = load_case(name)
     t1 = results["none"].makespan if "none" in results else math.nan
     t2 = results["interlock"].makespan if "interlock" in results else math.nan
     t3 = results["allocation"].makespan if "allocation" in results else math.nan
     t_orc = orc.makespan_s if orc is not None else math.nan
+    t_unt = untimed.makespan_s if untimed is not None else math.nan
     methods: dict[str, Any] = {}
     for m, r in results.items():
         entry: dict[str, Any] = {
@@ -198,6 +225,7 @@ def summarise_case(
             "step_asides": r.step_asides,
             "invariant_violations": r.invariant_violations,
             "oracle_gap": _r(r.makespan / t_orc - 1.0, 4) if orc is not None else None,
+            "untimed_gap": _r(r.makespan / t_unt - 1.0, 4) if untimed is not None else None,
         }
         if not r.completed or r.failed or r.rejected:
             entry["completed"] = r.completed
@@ -211,6 +239,9 @@ def summarise_case(
         "T3": _r(t3),
         "T_oracle": _r(t_orc),
         "Q_oracle": _r(q_value(t1, t2, t_orc), 4),
+        "T_oracle_untimed": _r(t_unt),
+        "Q_oracle_untimed": _r(q_value(t1, t2, t_unt), 4),
+        "timing_gap_s": _r(t_unt - t_orc),
         "methods": methods,
     }
 
@@ -242,7 +273,7 @@ def run_apps(
         if m not in METHOD_NAMES:
             raise ValueError(f"unknown method {m!r}; known: {', '.join(METHOD_NAMES)}")
     all_methods = tuple(dict.fromkeys((*BASELINES, *extra)))
-    tasks = [(c, m, step_s) for c in cases for m in (*all_methods, "oracle")]
+    tasks = [(c, m, step_s) for c in cases for m in (*all_methods, *ORACLE_JOBS)]
     n_jobs = max(1, jobs if jobs is not None else min(len(tasks), os.cpu_count() or 1))
     done: dict[tuple[str, str], RunResult | OracleResult] = {}
     if n_jobs == 1:
@@ -258,7 +289,15 @@ def run_apps(
         results = {m: done[(c, m)] for m in all_methods}
         runs = {m: r for m, r in results.items() if isinstance(r, RunResult)}
         orc = done[(c, "oracle")]
-        entries.append(summarise_case(c, runs, orc if isinstance(orc, OracleResult) else None))
+        unt = done[(c, "oracle_untimed")]
+        entries.append(
+            summarise_case(
+                c,
+                runs,
+                orc if isinstance(orc, OracleResult) else None,
+                unt if isinstance(unt, OracleResult) else None,
+            )
+        )
         if charts is not None:
             arms = list(load_case(c).programs)
             for m, r in runs.items():
@@ -321,12 +360,13 @@ def format_report(report: dict[str, Any]) -> str:
         return "n/a" if v is None else f"{v:.{nd}f}"
 
     lines: list[str] = []
-    head = f"{'case':18}{'prio':>5}{'T1':>8}{'T2':>8}{'T3':>8}{'T_orc':>8}"
+    head = f"{'case':18}{'prio':>5}{'T1':>8}{'T2':>8}{'T3':>8}{'T_orc':>8}{'T_unt':>8}"
     lines.append(head + "".join(f"{m[:12]:>13}" for m in methods[2:]))
     for e in report["scenarios"]:
         row = (
             f"{e['name'][:18]:18}{'yes' if e['priority'] else 'no':>5}{f(e['T1']):>8}"
             f"{f(e['T2']):>8}{f(e['T3']):>8}{f(e['T_oracle']):>8}"
+            f"{f(e.get('T_oracle_untimed')):>8}"
         )
         cells = []
         for m in methods[2:]:
@@ -360,5 +400,9 @@ def format_report(report: dict[str, Any]) -> str:
             f"{100 * TARGET_ORACLE_GAP:.0f} % of T_oracle everywhere: {t.get('oracle_gap_met')}, "
             f"zero collisions: {t.get('zero_collisions')}"
         )
+    lines.append(
+        "T_orc: offline optimum (timing known); T_unt: optimum without timing bets (each command "
+        "whole, started only when its sweep is clear of all the other arm still holds)"
+    )
     lines.append(f"wall time {report['wall_s']:.1f} s")
     return "\n".join(lines)

@@ -364,14 +364,92 @@ def _requirements(mine: ArmTimeline, flat_other: _Flat, other: ArmTimeline) -> I
     return need
 
 
+def remaining_sets(f: _Flat) -> list[IntArray]:
+    """Per timeline position: everything the arm will still occupy until its command ends.
+
+    Standing at a command boundary that is its standing occupancy; inside a command, the
+    elements of the rest of the command's steps and of its end position: what a reservation
+    freed only as the arm passes (from feedback) still holds at that moment.
+    """
+    out: list[IntArray] = [f.occupancy[-1]] * f.size
+    for p in range(f.size - 1, -1, -1):
+        if f.idle[p] or p == f.size - 1:
+            out[p] = f.occupancy[p]
+        else:
+            out[p] = np.union1d(f.occupancy[p], out[p + 1])
+    return out
+
+
+def start_gates(f_mine: _Flat, f_other: _Flat) -> BoolArray:
+    """``G[j, p]``: command ``j`` of ``f_mine`` may start while the other arm is at ``p``.
+
+    Its whole sweep (every step of the command, with both standing occupancies) must be
+    disjoint from what the other arm still holds at ``p`` (:func:`remaining_sets`): the rule of
+    a reservation planner that knows positions but not timing.
+    """
+    n = len(f_mine.idle_pos) - 1
+    rem = remaining_sets(f_mine)
+    whole = [
+        np.union1d(f_mine.occupancy[int(f_mine.idle_pos[j])], rem[int(f_mine.idle_pos[j]) + 1])
+        for j in range(n)
+    ]
+    gates: BoolArray = ~conflict_matrix(whole, remaining_sets(f_other))
+    return gates
+
+
+def _starts(f: _Flat, p: IntArray, d: int) -> tuple[BoolArray, IntArray]:
+    """Which of the moves ``p -> p + d`` start a command, and that command's index."""
+    if d == 0:
+        return np.zeros(p.shape, dtype=np.bool_), np.zeros(p.shape, dtype=np.int64)
+    new = np.minimum(p + d, f.size - 1)
+    starts = ~f.idle[new] & ((d == 2) | f.idle[p])
+    return starts, f.cmd_of[new]
+
+
+def _gate_filter(
+    gates: tuple[BoolArray, BoolArray] | None,
+    f1: _Flat,
+    f2: _Flat,
+    p1: IntArray,
+    p2: IntArray,
+    d1: int,
+    d2: int,
+) -> BoolArray:
+    """Mask of joint moves ``(p1, p2) -> (p1 + d1, p2 + d2)`` the start gates allow.
+
+    A command started by the move must be clear of what the other arm holds at its new
+    position: during the step the command starts in, the other arm is there (when both start
+    at once, each is checked against the other's whole new command).
+    """
+    ok = np.ones(p1.shape, dtype=np.bool_)
+    if gates is None:
+        return ok
+    g1, g2 = gates
+    s1, c1 = _starts(f1, p1, d1)
+    s2, c2 = _starts(f2, p2, d2)
+    n1, n2 = np.minimum(p1 + d1, f1.size - 1), np.minimum(p2 + d2, f2.size - 1)
+    if np.any(s1):
+        ok &= ~s1 | g1[np.minimum(c1, g1.shape[0] - 1), n2]
+    if np.any(s2):
+        ok &= ~s2 | g2[np.minimum(c2, g2.shape[0] - 1), n1]
+    return ok
+
+
 def solve(
     timelines: Sequence[ArmTimeline],
     step_s: float = DEFAULT_STEP_S,
     *,
     ignore_conflicts: bool = False,
+    position_only: bool = False,
     max_steps: int = MAX_STEPS,
 ) -> OracleResult:
-    """Minimum-makespan release schedule of two arm timelines (see the module docstring)."""
+    """Minimum-makespan release schedule of two arm timelines (see the module docstring).
+
+    ``position_only`` adds the start gates of :func:`start_gates`: a command starts only when
+    its whole sweep is disjoint from everything the other arm still holds.  That is the best
+    any method can do that releases each command whole, on its fixed path, knowing where the
+    other arm is but not when it will be elsewhere (no timing bet).
+    """
     if len(timelines) != 2:
         raise OracleError(f"the oracle coordinates exactly two arms (got {len(timelines)})")
     t_wall = time.perf_counter()
@@ -382,6 +460,11 @@ def solve(
         C = np.zeros((P1, P2), dtype=np.bool_)
     else:
         C = conflict_matrix(f1.occupancy, f2.occupancy)
+    gates = (
+        (start_gates(f1, f2), start_gates(f2, f1))
+        if position_only and not ignore_conflicts
+        else None
+    )
     need1 = _requirements(t1, f2, t2)[f1.cmd_of]  # (P1,) other-arm position needed to start
     need2 = _requirements(t2, f1, t1)[f2.cmd_of]
     early1 = math.ceil(t1.start_delay_s / step_s - 1e-9)
@@ -414,6 +497,8 @@ def solve(
                 if k >= gate and d1 == 0 and d2 == 0:
                     continue  # standing still in both arms: already visited
                 sel = m1 & m2
+                if gates is not None and np.any(sel):
+                    sel[sel] = _gate_filter(gates, f1, f2, p1[sel], p2[sel], d1, d2)
                 cands.append((p1[sel] + d1) * P2 + (p2[sel] + d2))
         nxt = np.unique(np.concatenate(cands)) if cands else np.empty(0, dtype=np.int64)
         nxt = nxt[~C[nxt // P2, nxt % P2]]
@@ -432,7 +517,8 @@ def solve(
         a1, a2 = np.array([q1]), np.array([q2])
         ok1 = _moves(f1, need1, early1, a1, a2, k)[d1][0]
         ok2 = _moves(f2, need2, early2, a2, a1, k)[d2][0]
-        return bool(ok1 and ok2)
+        ok3 = _gate_filter(gates, f1, f2, a1, a2, d1, d2)[0]
+        return bool(ok1 and ok2 and ok3)
 
     path = _backtrack(layers, goal, P2, legal)
     releases: dict[str, list[Release]] = {t1.arm: [], t2.arm: []}
@@ -491,11 +577,16 @@ def oracle_for_programs(
     q_start: Mapping[str, FloatArray],
     start_times: Mapping[str, float] | None = None,
     step_s: float = DEFAULT_STEP_S,
+    *,
+    position_only: bool = False,
 ) -> OracleResult:
-    """The optimum of ``programs`` (two arms, the inputs of :func:`run_programs`) on ``cell``."""
+    """The optimum of ``programs`` (two arms, the inputs of :func:`run_programs`) on ``cell``.
+
+    ``position_only``: the optimum without timing bets (see :func:`solve`).
+    """
     start_times = start_times or {}
     tls = [
         build_timeline(cell, a, p, q_start[a], step_s, start_times.get(a, 0.0))
         for a, p in programs.items()
     ]
-    return solve(tls, step_s)
+    return solve(tls, step_s, position_only=position_only)

@@ -149,15 +149,17 @@ def check_paths(prep: PreparedScenario) -> list[str]:
     return problems
 
 
-def oracle(prep: PreparedScenario, step_s: float = DEFAULT_STEP_S) -> OracleResult:
-    """The offline optimum of a prepared scenario."""
+def oracle(
+    prep: PreparedScenario, step_s: float = DEFAULT_STEP_S, *, position_only: bool = False
+) -> OracleResult:
+    """The offline optimum of a prepared scenario (``position_only``: without timing bets)."""
     tls = [
         build_timeline(
             prep.cell, arm, prog, prep.q_start[arm], step_s, prep.start_times.get(arm, 0.0)
         )
         for arm, prog in prep.programs.items()
     ]
-    return solve(tls, step_s)
+    return solve(tls, step_s, position_only=position_only)
 
 
 def _t_max(prep: PreparedScenario) -> float:
@@ -197,9 +199,12 @@ def _r(v: float) -> float | None:
 
 
 def summarise(
-    sc: Scenario, results: dict[str, RunResult], orc: OracleResult | None
+    sc: Scenario,
+    results: dict[str, RunResult],
+    orc: OracleResult | None,
+    untimed: OracleResult | None = None,
 ) -> dict[str, Any]:
-    """The ``bench apps`` entry of one scenario from its runs and its oracle result."""
+    """The ``bench apps`` entry of one scenario from its runs and its oracle results."""
     t1 = results["none"].makespan if "none" in results else math.nan
     t2 = results["interlock"].makespan if "interlock" in results else math.nan
     methods: dict[str, Any] = {}
@@ -219,6 +224,7 @@ def summarise(
         "T1": _r(t1),
         "T2": _r(t2),
         "T_oracle": _r(orc.makespan_s) if orc is not None else None,
+        "T_oracle_untimed": _r(untimed.makespan_s) if untimed is not None else None,
         "methods": methods,
     }
 
@@ -241,7 +247,8 @@ def run_scenario(
     results = run_methods(prep, methods)
     wall_methods = time.perf_counter() - t0
     orc = oracle(prep, step_s) if with_oracle else None
-    entry = summarise(prep.scenario, results, orc)
+    untimed = oracle(prep, step_s, position_only=True) if with_oracle else None
+    entry = summarise(prep.scenario, results, orc, untimed)
     entry_wall[prep.scenario.name] = wall_methods
     return entry, results, orc
 

@@ -44,6 +44,10 @@ def test_bench_apps_json_keys(capsys: pytest.CaptureFixture[str], tmp_path: Path
         if m != "none":
             assert v["collisions"] == 0
     assert entry["T1"] < entry["T_oracle"] < entry["T2"]
+    # without timing bets the optimum is later; the gap is what only timing knowledge buys
+    assert entry["T_oracle"] < entry["T_oracle_untimed"] < entry["T2"]
+    assert entry["timing_gap_s"] == pytest.approx(entry["T_oracle_untimed"] - entry["T_oracle"])
+    assert entry["methods"]["timed"]["untimed_gap"] is not None
     assert out["mean_Q"]["timed"] is None  # no scenario in this run: Table 3 is not averaged
     assert (tmp_path / "table3_timed.svg").is_file()
 

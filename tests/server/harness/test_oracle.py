@@ -134,6 +134,43 @@ def _no_conflict(res: OracleResult, a: ArmTimeline, b: ArmTimeline) -> None:
         assert np.intersect1d(sa[k], sb[k]).size == 0, k
 
 
+def test_untimed_oracle_starts_a_command_only_clear_of_what_the_other_still_holds() -> None:
+    # a passes element 5 in the first half of its motion, then goes on elsewhere (element 7);
+    # b needs element 5 at the end of its motion.  Knowing a's timing, b may start at once (it
+    # reaches 5 after a has left it); knowing only positions, b must wait until a is past 5.
+    a = tl("a", [cmd(10, [el(5)] * 5 + [el(7)] * 5)])
+    b = tl("b", [cmd(10, [NONE] * 8 + [el(5)] * 2)])
+    timed = solve([a, b], H)
+    untimed = solve([a, b], H, position_only=True)
+    assert timed.makespan_s == pytest.approx(1.0)
+    assert untimed.makespan_s == pytest.approx(1.5)
+    assert untimed.releases["b"][0].t_release_s == pytest.approx(0.5)
+    # b's whole command holds 5 once it starts: a may not start into 5 while b still moves
+    c = tl("c", [cmd(2, el(9), index=0), cmd(4, el(5), index=1)])
+    d = tl("d", [cmd(6, [NONE] * 5 + [el(5)])])
+    res = solve([c, d], H, position_only=True)
+    rc = res.releases["c"][1]
+    rd = res.releases["d"][0]
+    assert rc.t_release_s >= rd.t_end_s - 1e-9 or rd.t_release_s >= rc.t_end_s - 1e-9
+    assert solve([c, d], H).makespan_s < res.makespan_s
+
+
+def test_untimed_oracle_lies_between_the_oracle_and_serial_order(paper_cell: CellModel) -> None:
+    arms = ["arm1", "arm2"]
+    programs = {a: moves(a, table3_program(a)) for a in arms}
+    q0 = {a: start_configuration(paper_cell, a, table3_program(a)[0][1]) for a in arms}
+    timed = oracle_for_programs(paper_cell, programs, q0)
+    untimed = oracle_for_programs(paper_cell, programs, q0, position_only=True)
+    assert timed.makespan_s < untimed.makespan_s
+    from server.harness.oracle import build_timeline
+
+    tls = [build_timeline(paper_cell, a, programs[a], q0[a], untimed.step_s) for a in arms]
+    _no_conflict(untimed, *tls)
+    # serial: one arm's whole program after the other's bounds it from above
+    serial = sum(c.steps for t in tls for c in t.commands) * untimed.step_s
+    assert untimed.makespan_s <= serial + 1e-9
+
+
 def test_table3_oracle_between_t1_and_method_2(paper_cell: CellModel) -> None:
     report, _ = run_table4(paper_cell.config, paper_cell, methods=("none", "allocation"))
     arms = ["arm1", "arm2"]
@@ -187,7 +224,8 @@ def test_cli_oracle_and_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     )
     assert main(["bench", "run", str(p), "--json"]) == 0
     entry = json.loads(capsys.readouterr().out)
-    assert set(entry) == {"name", "priority", "T1", "T2", "T_oracle", "methods"}
+    assert set(entry) == {"name", "priority", "T1", "T2", "T_oracle", "T_oracle_untimed", "methods"}
+    assert entry["T_oracle"] <= entry["T_oracle_untimed"]
     assert entry["name"] == "t3_once" and entry["priority"] is False
     assert set(entry["methods"]) == set(METHOD_NAMES)
     for v in entry["methods"].values():
