@@ -11,7 +11,9 @@ Deadlock (§5): (1) arms that WAIT on each other in a cycle of the wait-for grap
 WAITing arm blocked by an IDLE arm (no command to run, so it would never free anything).  One
 arm steps aside along +-x, +-y or +-z of W, choosing the direction and distance that frees the
 needed elements soonest (shortest expected motion time), whose own path is free and stays in its
-workspace.  It does not go back afterwards: its next motion is re-planned from where it stands.
+workspace.  When no axis step frees every needed element (thick link spheres, an arm parked deep
+in the shared area), the arm's home pose (``home_q_deg`` of the cell file) is a candidate too.
+It does not go back afterwards: its next motion is re-planned from where it stands.
 
 Which arm steps aside:
 - case (2): the IDLE arm (the paper: the waiting arm has not completed its motion, so it has
@@ -52,10 +54,12 @@ STEP_DIRECTIONS: tuple[tuple[float, float, float], ...] = (
 )
 """Step-aside directions: the six axis directions of W (paper §5, Fig. 13)."""
 STEP_DISTANCES = tuple(0.025 * k for k in range(1, 17))
+"""Candidate step-aside distances (m): 25 mm to 400 mm in element-sized steps."""
+PLAN_CACHE = 64
+"""Step-aside plans remembered (per unchanged cell state; see ``plan_step_aside``)."""
 MAX_STEP_ASIDES = 6
 """Step-asides made for the same waiting commands before the deadlock is reported as
 unresolved (the waiting arms say so) instead of moving the other arm again and again."""
-"""Candidate step-aside distances (m): 25 mm to 400 mm in element-sized steps."""
 
 
 def prefix_sweep(sweep: PathSweep, w: int) -> PathSweep:
@@ -103,6 +107,7 @@ class Allocation(Method):
         self.use_waiting_positions = use_waiting_positions
         self.idle_grace_s = idle_grace_s
         self._step_count: dict[tuple[str, ...], int] = {}
+        self._plans: dict[tuple[object, ...], StepAside | None] = {}
         self._unresolved: set[tuple[str, ...]] = set()
 
     # ------------------------------------------------------------------ release
@@ -172,26 +177,52 @@ class Allocation(Method):
         a = best[3]
         return a, [w for w in graph if a in graph[w]]
 
-    def needed_from(self, arm: int, waiters: list[int]) -> IntArray:
-        """Elements held by ``arm`` that the ``waiters``' head motions need."""
+    def waiters_need(self, waiters: list[int]) -> IntArray:
+        """Every element the ``waiters``' head motions need (their whole sweeps)."""
         p = self.planner
-        mine = p.table.of(arm)
-        need: list[IntArray] = []
-        for w in waiters:
-            sw = p.arms[w].head_sweep
-            if sw is not None:
-                need.append(np.intersect1d(mine, sw.elements, assume_unique=True))
-        return np.unique(np.concatenate(need)) if need else np.empty(0, dtype=np.int64)
+        need = [p.arms[w].head_sweep for w in waiters]
+        sets = [sw.elements for sw in need if sw is not None]
+        return np.unique(np.concatenate(sets)) if sets else np.empty(0, dtype=np.int64)
+
+    def _snapshot(self) -> tuple[object, ...]:
+        """What a step-aside plan depends on: every arm's position, motion, head and holdings."""
+        p = self.planner
+        return tuple(
+            (
+                None if r.q is None else r.q.tobytes(),
+                r.state,
+                None if r.inflight is None else r.inflight.id,
+                r.progress,
+                None if r.head is None else r.head.id,
+                p.table.count_of(r.index),
+            )
+            for r in p.arms
+        )
 
     def plan_step_aside(self, arm: int, waiters: list[int]) -> StepAside | None:
-        """The step-aside of ``arm`` that frees what ``waiters`` need soonest, or None."""
+        """The step-aside of ``arm`` that frees what ``waiters`` need soonest, or None.
+
+        Plans are remembered for an unchanged cell (same positions, motions, heads and
+        holdings), so a deadlock that nothing can resolve costs one search, not one per tick.
+        """
+        key = (arm, tuple(waiters), self._snapshot())
+        if key in self._plans:
+            return self._plans[key]
+        if len(self._plans) >= PLAN_CACHE:
+            self._plans.clear()
+        plan = self._plan_step_aside(arm, waiters)
+        self._plans[key] = plan
+        return plan
+
+    def _plan_step_aside(self, arm: int, waiters: list[int]) -> StepAside | None:
         p = self.planner
         rec = p.arms[arm]
         if rec.q is None:
             return None
         cell = p.cell
         kin = cell.arms[arm].kin
-        needed = self.needed_from(arm, waiters)
+        need_all = self.waiters_need(waiters)
+        needed = np.intersect1d(p.table.of(arm), need_all, assume_unique=True)
         if needed.size == 0:
             return None
         X0 = kin.fk(rec.q)
@@ -210,15 +241,25 @@ class Allocation(Method):
                 if cell.ews_violation(arm, kin.sphere_centres(res.q)) is not None:
                     break
                 rest = cell.occupancy(arm, res.q)
-                left = int(np.intersect1d(rest, needed, assume_unique=True).size)
+                left = int(np.intersect1d(rest, need_all, assume_unique=True).size)
                 dur = move_duration(dist, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
                 candidates.append((left, dur, float(di), X, res.q))
                 if left == 0:
                     break
+        if not any(c[0] == 0 for c in candidates):
+            # No axis step frees everything (thick links, an arm parked deep in the shared
+            # area): the arm's home pose, out of the shared area in a sane cell, is a candidate.
+            home = cell.arms[arm].home_q
+            rest = cell.occupancy(arm, home)
+            left = int(np.intersect1d(rest, need_all, assume_unique=True).size)
+            dist = float(np.linalg.norm(kin.fk(home)[:3, 3] - X0[:3, 3]))
+            if dist > 1e-3 and cell.ews_violation(arm, kin.sphere_centres(home)) is None:
+                dur = move_duration(dist, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
+                candidates.append((left, dur, float(len(STEP_DIRECTIONS)), kin.fk(home), home))
         candidates.sort(key=lambda c: (c[0], c[1], c[2]))
         for left, dur, _di, _X, q_t in candidates:
             if left >= needed.size:
-                break  # frees nothing: pointless
+                break  # blocks as much of the waiters' paths as now: pointless
             try:
                 sw = cell.sweep(arm, rec.q, q_target=q_t)
             except PathError:
@@ -249,6 +290,9 @@ class Allocation(Method):
         plan = None
         if self._step_count.get(key, 0) < MAX_STEP_ASIDES:
             plan = self.plan_step_aside(arm, waiters)
+            if plan is not None and not p.table.is_free_for(arm, plan.sweep.elements):
+                self._plans.clear()  # a remembered plan no longer fits: plan afresh
+                plan = self.plan_step_aside(arm, waiters)
         if plan is None:
             if key not in self._unresolved:
                 self._unresolved.add(key)
