@@ -76,6 +76,20 @@ class CellModel:
                 ArmInCell(i, a.name, kin, a.path_model, base[:2].copy(), reach * 1.02, home)
             )
         self.arms = tuple(arms)
+        self._ews_planes: list[tuple[FloatArray, FloatArray]] = []
+        """Per arm: unit normals (others, 2) of the bisectors towards the other bases (in x, y
+        of W) and their offsets (others,), m: ``normal · p - offset > 0`` is the other's side."""
+        for mine in self.arms:
+            normals = []
+            offsets = []
+            for other in self.arms:
+                if other.index == mine.index:
+                    continue
+                nv = other.base_xy - mine.base_xy
+                nv = nv / float(np.linalg.norm(nv))
+                normals.append(nv)
+                offsets.append(float(0.5 * (mine.base_xy + other.base_xy) @ nv))
+            self._ews_planes.append((np.array(normals).reshape(-1, 2), np.array(offsets)))
         size = config.workspace.voxel_mm * MM
         common = config.workspace.common
         self.derived = common == "derive"
@@ -145,45 +159,51 @@ class CellModel:
         self._occ_cache[key] = occ
         return occ
 
+    def _ews_bad(self, arm: int, centres: FloatArray) -> BoolArray:
+        """Mask (others, n): sphere ``i`` (of ``centres`` (n, 3), W, m) reaches into the EWS of
+        the ``o``-th other arm (in cell order)."""
+        r = self.sphere_radius
+        inside = np.all(
+            (centres - r >= self.cws_lo - 1e-9) & (centres + r <= self.cws_hi + 1e-9), axis=1
+        )
+        normals, offsets = self._ews_planes[arm]
+        signed = centres[:, :2] @ normals.T - offsets  # (n, others); > 0: the other's side
+        return np.asarray(np.greater(signed.T, -r) & ~inside)
+
     def ews_violation(self, arm: int, centres: FloatArray) -> str | None:
         """Why spheres (n, 3) of ``arm`` reach into another arm's EWS, or None if they do not.
 
         A sphere may cross the bisector towards another base only while it lies wholly inside the
         common workspace box (conservative: partial overlap of the EWS counts as a violation).
         """
-        if self.derived:
+        if self.derived or len(self.arms) < 2:
             return None
-        r = self.sphere_radius
-        inside = np.all(
-            (centres - r >= self.cws_lo - 1e-9) & (centres + r <= self.cws_hi + 1e-9), axis=1
+        bad = self._ews_bad(arm, centres)
+        hit = np.flatnonzero(bad.any(axis=1))
+        if hit.size == 0:
+            return None
+        o = int(hit[0])
+        other = [a for a in self.arms if a.index != arm][o]
+        p = centres[int(np.flatnonzero(bad[o])[0])] / MM
+        return (
+            f"out of workspace: a link sphere at ({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm "
+            f"reaches into the external workspace of {other.name!r}"
         )
-        own = self.arms[arm].base_xy
-        for other in self.arms:
-            if other.index == arm:
-                continue
-            n = other.base_xy - own
-            dist = float(np.linalg.norm(n))
-            n = n / dist
-            mid = 0.5 * (own + other.base_xy)
-            signed = (centres[:, :2] - mid) @ n  # > 0: on the other arm's side
-            bad = (signed > -r) & ~inside
-            if np.any(bad):
-                p = centres[int(np.flatnonzero(bad)[0])] / MM
-                return (
-                    f"out of workspace: a link sphere at ({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm "
-                    f"reaches into the external workspace of {other.name!r}"
-                )
-        return None
 
     def check_sweep(self, arm: int, sweep: PathSweep) -> None:
         """Raise :class:`OutOfWorkspace` if any sample of ``sweep`` violates the EWS rule."""
-        if self.derived:
+        if self.derived or len(self.arms) < 2:
             return
-        kin = self.arms[arm].kin
-        for q in sweep.q:
-            why = self.ews_violation(arm, kin.sphere_centres(q))
-            if why is not None:
-                raise OutOfWorkspace(why)
+        centres = sweep.centres
+        if centres is None:
+            centres = self.arms[arm].kin.sphere_centres_batch(sweep.q)
+        k, n, _ = centres.shape
+        bad = self._ews_bad(arm, centres.reshape(-1, 3)).reshape(-1, k, n).any(axis=(0, 2))
+        first = np.flatnonzero(bad)
+        if first.size:
+            why = self.ews_violation(arm, centres[int(first[0])])
+            assert why is not None
+            raise OutOfWorkspace(why)
 
     def sweep(
         self,

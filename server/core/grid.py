@@ -6,7 +6,10 @@ radius ``sqrt(3)/2 * size``); an element is occupied by a link sphere (LMS) of r
 the distance between the two centres is at most ``r + r_wcms`` (paper Fig. 9).
 
 Occupancy is computed with a precomputed stencil: for each sphere centre only the elements
-whose centres can lie within reach of the voxel holding that centre are tested, in numpy.
+whose centres can lie within reach of the voxel holding that centre are tested, in numpy, and the
+hits are de-duplicated in a scratch mask over the box of voxels the spheres can reach, so the
+cost depends on the spheres, never on the size of the grid (a derived common workspace holds up
+to ~1 M elements).
 """
 
 from __future__ import annotations
@@ -17,18 +20,44 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from server.core import intsets
+
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
+SEGMENT_MASK_LIMIT = 1 << 23
+"""Largest (element, segment) scratch mask (bytes) of :meth:`VoxelGrid.occupied_segments`;
+beyond it the pairs are sorted instead."""
+
 
 @dataclass(frozen=True)
 class Stencil:
-    """Integer element offsets (k, 3) that can be within ``reach`` (m) of a point in a voxel."""
+    """Integer element offsets (k, 3) that can be within ``reach`` (m) of a point in a voxel.
+
+    ``shifted`` are the offsets plus one half (k, 3), ``shifted_sq`` their squared lengths and
+    ``minus2_shifted_t`` is ``-2 * shifted.T`` (3, k), all in voxel units: the squared distance
+    from a point at ``d`` in [0, 1)^3 inside voxel ``b`` to the centre of voxel ``b + o`` is
+    ``|o + 1/2 - d|²``.  ``span`` is the largest offset along any axis (voxels).
+    """
 
     reach: float
     offsets: IntArray
-    offset_centres: FloatArray = field(repr=False)
+    shifted_sq: FloatArray = field(repr=False)
+    minus2_shifted_t: FloatArray = field(repr=False)
+    span: int
+
+
+@dataclass(frozen=True)
+class _Box:
+    """A box of voxels in grid index coordinates (may stick out of the grid): corner, extent."""
+
+    lo: tuple[int, int, int]
+    ext: tuple[int, int, int]
+
+    @property
+    def count(self) -> int:
+        return self.ext[0] * self.ext[1] * self.ext[2]
 
 
 class VoxelGrid:
@@ -47,13 +76,19 @@ class VoxelGrid:
         self.hi = self.lo + np.array(self.shape) * self.size
         self.r_wcms = math.sqrt(3.0) / 2.0 * self.size
         """Radius (m) of an element's circumscribed sphere (WCMS)."""
-        ix, iy, iz = np.meshgrid(*(np.arange(n) for n in self.shape), indexing="ij")
-        self.centres: FloatArray = (
-            self.lo + (np.stack([ix, iy, iz], axis=-1).reshape(-1, 3) + 0.5) * self.size
-        )
-        """Element centres (count, 3) in W, by flat index."""
         self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.int64)
         self._stencils: dict[float, Stencil] = {}
+        self._centres: FloatArray | None = None
+
+    @property
+    def centres(self) -> FloatArray:
+        """Element centres (count, 3) in W, m, by flat index (built on first use)."""
+        if self._centres is None:
+            ix, iy, iz = np.meshgrid(*(np.arange(n) for n in self.shape), indexing="ij")
+            self._centres = (
+                self.lo + (np.stack([ix, iy, iz], axis=-1).reshape(-1, 3) + 0.5) * self.size
+            )
+        return self._centres
 
     @classmethod
     def covering(cls, lo: FloatArray, hi: FloatArray, size: float) -> VoxelGrid:
@@ -65,7 +100,7 @@ class VoxelGrid:
         return cls(lo - slack / 2.0, (int(n[0]), int(n[1]), int(n[2])), size)
 
     def stencil(self, radius: float) -> Stencil:
-        """Stencil for spheres of ``radius`` (m); cached per radius (a handful per cell)."""
+        """Stencil for spheres of ``radius`` (m); cached per radius (at most 64 radii)."""
         key = round(radius, 9)
         st = self._stencils.get(key)
         if st is None:
@@ -76,10 +111,100 @@ class VoxelGrid:
             # A centre anywhere in voxel 0 is within half a diagonal of its centre.
             keep = np.linalg.norm(off * self.size, axis=1) <= reach + self.r_wcms + 1e-12
             off = off[keep].astype(np.int64)
-            st = Stencil(reach, off, off.astype(np.float64) * self.size)
+            sh = off.astype(np.float64) + 0.5
+            st = Stencil(
+                reach,
+                off,
+                np.einsum("ij,ij->i", sh, sh),
+                np.ascontiguousarray(-2.0 * sh.T),
+                int(np.max(np.abs(off))) if off.size else 0,
+            )
             if len(self._stencils) < 64:
                 self._stencils[key] = st
         return st
+
+    def _hits(
+        self, centres: FloatArray, st: Stencil
+    ) -> tuple[BoolArray | None, IntArray, FloatArray, _Box] | None:
+        """Stencil distances of spheres to elements, indexed in a local box of voxels.
+
+        Args:
+            centres: sphere centres (n, 3) in W, m.
+            st: the stencil of the largest reach asked for.
+
+        Returns:
+            ``(keep, local, dist2, box)``: ``keep`` the spheres that can touch the grid at all
+            (a mask, or None when all can), ``local`` (n', k) the local flat index in ``box`` of
+            every stencil element of every kept sphere and ``dist2`` (n', k) its squared centre
+            distance in voxel units (compare with ``(reach / size)²``); None when no sphere can
+            touch the grid.
+        """
+        inv = 1.0 / self.size
+        rel = (centres - self.lo) * inv  # voxel units
+        fb = np.floor(rel)
+        base = fb.astype(np.int64)
+        s = st.span
+        nx, ny, nz = self.shape
+        bmin = base.min(axis=0).tolist()
+        bmax = base.max(axis=0).tolist()
+        keep: BoolArray | None = None
+        if (
+            bmin[0] < -s
+            or bmin[1] < -s
+            or bmin[2] < -s
+            or bmax[0] >= nx + s
+            or bmax[1] >= ny + s
+            or bmax[2] >= nz + s
+        ):
+            # spheres whose voxel is more than `span` outside the grid cannot touch it
+            keep = np.all((base >= -s) & (base < np.array(self.shape) + s), axis=1)
+            if not np.any(keep):
+                return None
+            rel, fb, base = rel[keep], fb[keep], base[keep]
+            bmin = base.min(axis=0).tolist()
+            bmax = base.max(axis=0).tolist()
+        d = rel - fb  # position inside the voxel, [0, 1)^3
+        dist2 = d @ st.minus2_shifted_t
+        dist2 += st.shifted_sq
+        dist2 += np.einsum("ij,ij->i", d, d)[:, None]
+        box = _Box(
+            (bmin[0] - s, bmin[1] - s, bmin[2] - s),
+            (
+                bmax[0] - bmin[0] + 2 * s + 1,
+                bmax[1] - bmin[1] + 2 * s + 1,
+                bmax[2] - bmin[2] + 2 * s + 1,
+            ),
+        )
+        ls = np.array([box.ext[1] * box.ext[2], box.ext[2], 1], dtype=np.int64)
+        corner = box.lo[0] * box.ext[1] * box.ext[2] + box.lo[1] * box.ext[2] + box.lo[2]
+        lb = base @ ls
+        lb -= corner
+        local = lb[:, None] + (st.offsets @ ls)[None, :]
+        return keep, local, dist2, box
+
+    def _to_flat(self, local: IntArray, box: _Box) -> tuple[IntArray, BoolArray | None]:
+        """Grid flat indices of sorted local indices of ``box``; mask of those inside the grid
+        (None when the box lies inside the grid).  Sorted input gives sorted output."""
+        ey, ez = box.ext[1], box.ext[2]
+        ix, rem = np.divmod(local, ey * ez)
+        iy, iz = np.divmod(rem, ez)
+        x0, y0, z0 = box.lo
+        nx, ny, nz = self.shape
+        inside: BoolArray | None = None
+        if x0 < 0 or y0 < 0 or z0 < 0 or x0 + box.ext[0] > nx or y0 + ey > ny or z0 + ez > nz:
+            inside = (
+                (ix >= -x0)
+                & (ix < nx - x0)
+                & (iy >= -y0)
+                & (iy < ny - y0)
+                & (iz >= -z0)
+                & (iz < nz - z0)
+            )
+        flat = ix * (ny * nz)
+        flat += iy * nz
+        flat += iz
+        flat += x0 * ny * nz + y0 * nz + z0
+        return flat, inside
 
     def occupied(self, centres: FloatArray, radius: float) -> IntArray:
         """Sorted unique flat indices of elements occupied by spheres (n, 3) of ``radius`` (m)."""
@@ -87,19 +212,15 @@ class VoxelGrid:
         if c.size == 0:
             return np.empty(0, dtype=np.int64)
         st = self.stencil(radius)
-        base = np.floor((c - self.lo) / self.size).astype(np.int64)  # (n, 3)
-        # Drop spheres that cannot touch the grid at all.
-        near = np.all((c > self.lo - st.reach) & (c < self.hi + st.reach), axis=1)
-        if not np.any(near):
+        got = self._hits(c, st)
+        if got is None:
             return np.empty(0, dtype=np.int64)
-        c, base = c[near], base[near]
-        cand = base[:, None, :] + st.offsets[None, :, :]  # (n, k, 3)
-        cen = self.lo + (cand + 0.5) * self.size
-        d2 = np.sum((cen - c[:, None, :]) ** 2, axis=-1)
-        ok = d2 <= st.reach * st.reach
-        ok &= np.all((cand >= 0) & (cand < np.array(self.shape)), axis=-1)
-        flat = cand[ok] @ self._strides
-        return np.unique(flat)
+        _, local, dist2, box = got
+        lim = st.reach / self.size
+        mask = np.zeros(box.count, dtype=np.bool_)
+        mask[local[dist2 <= lim * lim]] = True
+        flat, inside = self._to_flat(np.flatnonzero(mask), box)
+        return flat if inside is None else flat[inside]
 
     def occupied_labelled(
         self, centres: FloatArray, radii: FloatArray, labels: IntArray
@@ -109,7 +230,8 @@ class VoxelGrid:
         Args:
             centres: sphere centres (n, 3) in W, m.
             radii: sphere radii (n,), m.
-            labels: an integer label per sphere (n,), e.g. the path segment it belongs to.
+            labels: a non-negative integer label per sphere (n,), e.g. the path segment it
+                belongs to.
 
         Returns:
             ``(label, flat_index)`` arrays of the unique occupied (label, element) pairs, sorted
@@ -122,20 +244,85 @@ class VoxelGrid:
         if c.size == 0:
             return empty, empty
         st = self.stencil(float(np.max(r)))
-        near = np.all((c > self.lo - st.reach) & (c < self.hi + st.reach), axis=1)
-        if not np.any(near):
+        got = self._hits(c, st)
+        if got is None:
             return empty, empty
-        c, r, lab = c[near], r[near], lab[near]
-        base = np.floor((c - self.lo) / self.size).astype(np.int64)
-        cand = base[:, None, :] + st.offsets[None, :, :]
-        cen = self.lo + (cand + 0.5) * self.size
-        d2 = np.sum((cen - c[:, None, :]) ** 2, axis=-1)
-        reach = (r + self.r_wcms)[:, None]
-        ok = d2 <= reach * reach
-        ok &= np.all((cand >= 0) & (cand < np.array(self.shape)), axis=-1)
-        flat = cand @ self._strides
-        key = np.unique(np.broadcast_to(lab[:, None], ok.shape)[ok] * self.count + flat[ok])
-        return key // self.count, key % self.count
+        keep, local, dist2, box = got
+        lim = (r + self.r_wcms) / self.size
+        if keep is not None:
+            lab, lim = lab[keep], lim[keep]
+        ok = dist2 <= (lim * lim)[:, None]
+        n = box.count
+        key = intsets.unique((local + (lab * n)[:, None])[ok])
+        lab_out, loc = np.divmod(key, n)
+        flat, inside = self._to_flat(loc, box)
+        if inside is not None:
+            return lab_out[inside], flat[inside]
+        return lab_out, flat
+
+    def occupied_segments(
+        self, centres: FloatArray, segment_radius: FloatArray
+    ) -> tuple[IntArray, IntArray, IntArray]:
+        """Occupancy of the segments of a sampled motion, element by element.
+
+        Segment ``j`` (0 .. k-2) occupies what the spheres of samples ``j`` and ``j + 1``
+        occupy with radius ``segment_radius[j]``.  Each sample's spheres are tested once
+        against the stencil, with both neighbouring segments' radii.
+
+        Args:
+            centres: sphere centres (k, n, 3) of the k >= 2 samples, W, m.
+            segment_radius: sphere radius (k - 1,) per segment, m.
+
+        Returns:
+            ``(elements, first, last)``: the sorted flat indices of every element some segment
+            occupies, and per element the first and the last such segment.
+        """
+        k, n, _ = centres.shape
+        segs = k - 1
+        empty = np.empty(0, dtype=np.int64)
+        r = np.asarray(segment_radius, dtype=np.float64)
+        st = self.stencil(float(np.max(r)))
+        got = self._hits(centres.reshape(-1, 3), st)
+        if got is None:
+            return empty, empty, empty
+        keep, local, dist2, box = got
+        lim = (r + self.r_wcms) / self.size
+        lim2 = lim * lim
+        # per sphere: the limits of the segment before (-1: none) and after its sample
+        before = np.repeat(np.concatenate([[-1.0], lim2]), n)
+        after = np.repeat(np.concatenate([lim2, [-1.0]]), n)
+        seg_before = np.repeat(np.arange(-1, segs, dtype=np.int64), n)
+        if keep is not None:
+            before, after, seg_before = before[keep], after[keep], seg_before[keep]
+        # (element, segment) pairs in an element-major mask: index local * segs + segment
+        idx = (local * segs) + seg_before[:, None]
+        if box.count * segs > SEGMENT_MASK_LIMIT:  # long move, fine grid: sort instead
+            key = intsets.unique(
+                np.concatenate([idx[dist2 <= before[:, None]], idx[dist2 <= after[:, None]] + 1])
+            )
+            loc, sg = np.divmod(key, segs)
+            start = np.empty(loc.size, dtype=np.bool_)
+            start[:1] = True
+            np.not_equal(loc[1:], loc[:-1], out=start[1:])
+            at = np.flatnonzero(start)
+            cols, first = loc[at], sg[at]
+            last = sg[np.append(at[1:], loc.size) - 1]
+            flat, inside = self._to_flat(cols, box)
+            if inside is not None:
+                return flat[inside], first[inside], last[inside]
+            return flat, first, last
+        mask = np.zeros(box.count * segs + 1, dtype=np.bool_)
+        mask[idx[dist2 <= before[:, None]]] = True
+        mask[idx[dist2 <= after[:, None]] + 1] = True
+        pairs = mask[:-1].reshape(box.count, segs)
+        cols = np.flatnonzero(pairs.any(axis=1))
+        sub = pairs[cols]
+        first = np.argmax(sub, axis=1).astype(np.int64)
+        last = (segs - 1 - np.argmax(sub[:, ::-1], axis=1)).astype(np.int64)
+        flat, inside = self._to_flat(cols, box)
+        if inside is not None:
+            return flat[inside], first[inside], last[inside]
+        return flat, first, last
 
     def mask(self, indices: IntArray) -> BoolArray:
         """Boolean mask (count,) from flat indices."""

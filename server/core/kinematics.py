@@ -3,10 +3,17 @@
 One :class:`ArmKinematics` per arm of a cell: the immutable ``pin.Model`` and its own
 ``pin.Data`` workspace (not thread-safe; one per planner).  Poses are 4x4 matrices in W (m);
 joint vectors ``q`` have shape ``(nq,)`` in rad.
+
+Speed: one configuration goes through Pinocchio; many at once (the samples of a path) through
+:class:`server.core.chain.SerialChain` in numpy (``*_batch`` methods).  The IK iteration solves
+its 6x6 system with NumPy's LAPACK gufunc directly: ``np.linalg.solve`` spends ~9 µs of its
+~10 µs per call in Python-level checks (measured, NumPy 2.4), half an IK iteration.
 """
 
 from __future__ import annotations
 
+import importlib
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,8 +21,51 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from robots.description import TOOL_FRAME, LinkSphereModel, RobotDescription
+from server.core.chain import SerialChain
 
 FloatArray = npt.NDArray[np.float64]
+
+
+def _raw_det() -> Callable[[FloatArray], float]:
+    """``det`` of one square matrix through the gufunc behind ``np.linalg.det`` (see
+    :func:`_raw_solve`; ~1 µs instead of ~3 µs)."""
+    try:
+        umath_linalg = importlib.import_module("numpy.linalg._umath_linalg")
+        det1 = umath_linalg.det
+    except (ImportError, AttributeError):  # pragma: no cover - other NumPy builds
+        return lambda a: float(np.linalg.det(a))
+
+    def det(a: FloatArray) -> float:
+        return float(det1(a, signature="d->d"))
+
+    return det
+
+
+def _raw_solve() -> Callable[[FloatArray, FloatArray], FloatArray]:
+    """``x = A^-1 b`` for one square system, without ``np.linalg.solve``'s per-call overhead.
+
+    Uses the gufunc behind ``np.linalg.solve`` (private, present in NumPy 1.x and 2.x) when it
+    exists; else ``np.linalg.solve`` itself.  Only for well-conditioned systems (the damped
+    normal equations of the IK): the raw gufunc does not raise on a singular matrix.
+    """
+    try:
+        umath_linalg = importlib.import_module("numpy.linalg._umath_linalg")
+        solve1 = umath_linalg.solve1
+    except (ImportError, AttributeError):  # pragma: no cover - other NumPy builds
+
+        def fallback(a: FloatArray, b: FloatArray) -> FloatArray:
+            return np.asarray(np.linalg.solve(a, b), dtype=np.float64)
+
+        return fallback
+
+    def solve(a: FloatArray, b: FloatArray) -> FloatArray:
+        return np.asarray(solve1(a, b, signature="dd->d"), dtype=np.float64)
+
+    return solve
+
+
+_solve = _raw_solve()
+_det = _raw_det()
 
 IK_POSITION_TOL = 1e-5
 """IK success: tool position error below 10 µm ..."""
@@ -74,7 +124,13 @@ class ArmKinematics:
             local[i] = f.placement.act(np.asarray(c, dtype=np.float64))
         self._sphere_joint = np.array(joints, dtype=np.int64)
         self._sphere_local = local
-        self._joint_ids = np.unique(self._sphere_joint)
+        self._sphere_local_h = np.concatenate([local, np.ones((len(local), 1))], axis=1)
+        tool = self.model.frames[self.tool_frame_id]
+        self._tool_joint = np.array([int(tool.parentJoint)], dtype=np.int64)
+        self._tool_local = np.asarray(tool.placement.translation, dtype=np.float64)[None, :]
+        self.chain: SerialChain | None = SerialChain.from_model(self.model, self.X_WB)
+        """Batched FK of the arm placed in W, or None (then the batch methods loop)."""
+        self._damping = IK_DAMPING * np.eye(6)
 
     # ----------------------------------------------------------------- forward
     def within_limits(self, q: FloatArray, tol: float = 1e-9) -> bool:
@@ -91,20 +147,40 @@ class ArmKinematics:
     def sphere_centres(self, q: FloatArray) -> FloatArray:
         """LMS sphere centres (n, 3) in W (m) at configuration ``q``."""
         pin.forwardKinematics(self.model, self.data, q)
-        return self._sphere_centres_from_data()
-
-    def _sphere_centres_from_data(self) -> FloatArray:
-        R = np.empty((self.model.njoints, 3, 3))
-        t = np.zeros((self.model.njoints, 3))
-        R[0] = np.eye(3)
-        for j in self._joint_ids:
-            M = self.data.oMi[int(j)]
-            R[j] = M.rotation
-            t[j] = M.translation
-        sj = self._sphere_joint
-        p_B = np.einsum("nij,nj->ni", R[sj], self._sphere_local) + t[sj]
+        H = np.array([M.homogeneous for M in self.data.oMi])
+        p_B = (H[self._sphere_joint, :3] @ self._sphere_local_h[:, :, None])[:, :, 0]
         out: FloatArray = p_B @ self.X_WB[:3, :3].T + self.X_WB[:3, 3]
         return out
+
+    def sphere_centres_batch(self, qs: FloatArray) -> FloatArray:
+        """LMS sphere centres (k, n, 3) in W (m) of configurations ``qs`` (k, nq)."""
+        qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.nq)
+        if self.chain is None:
+            return np.stack([self.sphere_centres(q) for q in qs])
+        pl = self.chain.placements(qs)
+        return self.chain.points(pl, self._sphere_joint, self._sphere_local)
+
+    def path_geometry(self, qs: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Sphere centres (k, n, 3) and tool positions (k, 3) in W, m, and ``det J`` (k,) of
+        the tool Jacobian (m and rad; 0 for an arm with other than 6 joints), at ``qs``."""
+        qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.nq)
+        if self.chain is None or self.nq != 6:
+            centres = np.stack([self.sphere_centres(q) for q in qs])
+            tool = np.stack([self.fk(q)[:3, 3] for q in qs])
+            return centres, tool, np.array([self.jacobian_det(q) for q in qs])
+        pl = self.chain.placements(qs)
+        centres = self.chain.points(pl, self._sphere_joint, self._sphere_local)
+        tool = self.chain.points(pl, self._tool_joint, self._tool_local)[:, 0]
+        return centres, tool, self.chain.jacobian_det(pl, tool)
+
+    def jacobian_det(self, q: FloatArray) -> float:
+        """``det`` of the 6x6 tool Jacobian (``LOCAL``, m and rad) at ``q``; 0 unless nq = 6."""
+        if self.nq != 6:
+            return 0.0
+        J = pin.computeFrameJacobian(
+            self.model, self.data, q, self.tool_frame_id, pin.ReferenceFrame.LOCAL
+        )
+        return _det(J)
 
     # ----------------------------------------------------------------- inverse
     def ik(self, X_WT: FloatArray, q_seed: FloatArray, max_iter: int = IK_MAX_ITER) -> IkResult:
@@ -116,24 +192,29 @@ class ArmKinematics:
         never an exception.
         """
         target_B = self._bMo * pin.SE3(X_WT[:3, :3].copy(), X_WT[:3, 3].copy())
-        q = np.clip(np.asarray(q_seed, dtype=np.float64), self.q_lower, self.q_upper)
+        lo, hi = self.q_lower, self.q_upper
+        q = np.minimum(np.maximum(np.asarray(q_seed, dtype=np.float64), lo), hi)
         model, data, fid = self.model, self.data, self.tool_frame_id
+        local = pin.ReferenceFrame.LOCAL
+        tol_p2 = IK_POSITION_TOL * IK_POSITION_TOL
+        tol_r2 = IK_ROTATION_TOL * IK_ROTATION_TOL
         err = np.zeros(6)
         for it in range(1, max_iter + 1):
             pin.forwardKinematics(model, data, q)
-            oMf = pin.updateFramePlacement(model, data, fid)
-            err = pin.log6(oMf.actInv(target_B)).vector
-            pos_ok = np.linalg.norm(err[:3]) < IK_POSITION_TOL
-            if pos_ok and np.linalg.norm(err[3:]) < IK_ROTATION_TOL:
+            M = pin.updateFramePlacement(model, data, fid).actInv(target_B)
+            err = pin.log6(M).vector
+            e = err.tolist()
+            if (
+                e[0] * e[0] + e[1] * e[1] + e[2] * e[2] < tol_p2
+                and e[3] * e[3] + e[4] * e[4] + e[5] * e[5] < tol_r2
+            ):
                 return IkResult(q, iterations=it)
-            J = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL)
-            Jlog = pin.Jlog6(oMf.actInv(target_B))
-            Je = -Jlog @ J
-            dq = -Je.T @ np.linalg.solve(Je @ Je.T + IK_DAMPING * np.eye(6), err)
-            step = float(np.max(np.abs(dq)))
+            A = pin.Jlog6(M) @ pin.computeFrameJacobian(model, data, q, fid, local)
+            dq = A.T @ _solve(A @ A.T + self._damping, err)
+            step = float(np.abs(dq).max())
             if step > 0.5:  # keep steps small so the solution stays on the seed's branch
                 dq *= 0.5 / step
-            q = np.clip(q + dq, self.q_lower, self.q_upper)
+            q = np.minimum(np.maximum(q + dq, lo), hi)
         pos_err = float(np.linalg.norm(err[:3]))
         rot_err = float(np.linalg.norm(err[3:]))
         return IkResult(

@@ -71,6 +71,8 @@ class PathSweep:
         first_segment / last_segment: per entry of ``elements``, the first and last segment
            (0 .. k-2) whose sweep occupies it.
         length: tool path length, m.
+        centres: link-sphere centres (k, n, 3) in W, m, of every sample, when the sweep was
+           computed here (None for derived sweeps such as a prefix); the EWS check reuses them.
     """
 
     model: str
@@ -82,6 +84,7 @@ class PathSweep:
     last_segment: IntArray
     length: float
     segment_chord: FloatArray = field(repr=False)
+    centres: FloatArray | None = field(default=None, repr=False, compare=False)
 
     @property
     def segments(self) -> int:
@@ -103,69 +106,84 @@ def _inflated_radius(radius: float, chord: float) -> float:
 
 
 def sweep_samples(
-    kin: ArmKinematics, grid: VoxelGrid, q: FloatArray, s: FloatArray, model: str, length: float
+    kin: ArmKinematics,
+    grid: VoxelGrid,
+    q: FloatArray,
+    s: FloatArray,
+    model: str,
+    length: float,
+    centres: FloatArray | None = None,
+    tool: FloatArray | None = None,
 ) -> PathSweep:
-    """Occupancy of the segments between the given joint samples (already dense enough)."""
+    """Occupancy of the segments between the given joint samples (already dense enough).
+
+    ``centres`` (k, n, 3) and ``tool`` (k, 3), W, m, are the samples' sphere centres and tool
+    positions when the caller has them already.
+    """
     k = len(q)
-    centres = np.stack([kin.sphere_centres(qi) for qi in q])  # (k, n, 3)
-    n = centres.shape[1]
+    if centres is None or tool is None:
+        centres, tool, _ = kin.path_geometry(q)
+    r0 = kin.lms.radius + kin.tracking_margin
     if k == 1:
         chord = np.zeros(1)
-        c = centres[0]
-        radii = np.full(n, kin.lms.radius + kin.tracking_margin)
-        labels = np.zeros(n, dtype=np.int64)
+        elements = grid.occupied(centres[0], r0)
+        first = last = np.zeros(elements.size, dtype=np.int64)
     else:
         chord = np.max(np.linalg.norm(centres[1:] - centres[:-1], axis=-1), axis=1)  # (k-1,)
-        seg_r = np.array(
-            [_inflated_radius(kin.lms.radius + kin.tracking_margin, float(ch)) for ch in chord]
-        )
-        # each segment j: spheres at samples j and j+1 with the segment's radius
-        c = np.concatenate([centres[:-1], centres[1:]], axis=1).reshape(-1, 3)
-        radii = np.repeat(seg_r, 2 * n)
-        labels = np.repeat(np.arange(k - 1, dtype=np.int64), 2 * n)
-    lab, flat = grid.occupied_labelled(c, radii, labels)
-    if flat.size:
-        elements, inverse = np.unique(flat, return_inverse=True)
-        first = np.full(len(elements), np.iinfo(np.int64).max, dtype=np.int64)
-        last = np.full(len(elements), -1, dtype=np.int64)
-        np.minimum.at(first, inverse, lab)
-        np.maximum.at(last, inverse, lab)
-    else:
-        elements = first = last = np.empty(0, dtype=np.int64)
-    tool = np.stack([kin.fk(qi)[:3, 3] for qi in q])
-    return PathSweep(model, q, s, tool, elements, first, last, length, chord)
+        seg_r = np.array([_inflated_radius(r0, ch) for ch in chord.tolist()])
+        elements, first, last = grid.occupied_segments(centres, seg_r)
+    return PathSweep(model, q, s, tool, elements, first, last, length, chord, centres)
 
 
-def _refine(
-    kin: ArmKinematics, q: list[FloatArray], s: list[float], config_at: _ConfigAt
-) -> tuple[list[FloatArray], list[float]]:
-    """Subdivide segments whose spheres move more than MAX_SPHERE_STEP or joints jump."""
-    for _ in range(MAX_SUBDIVISION):
-        centres = [kin.sphere_centres(qi) for qi in q]
-        new_q = [q[0]]
-        new_s = [s[0]]
-        changed = False
-        for j in range(len(q) - 1):
-            chord = float(np.max(np.linalg.norm(centres[j + 1] - centres[j], axis=-1)))
-            if chord > MAX_SPHERE_STEP or float(np.max(np.abs(q[j + 1] - q[j]))) > MAX_JOINT_STEP:
-                sm = 0.5 * (s[j] + s[j + 1])
-                qm = config_at(sm, q[j])
-                new_q.append(qm)
-                new_s.append(sm)
-                changed = True
-            new_q.append(q[j + 1])
-            new_s.append(s[j + 1])
-        q, s = new_q, new_s
-        if not changed:
-            return q, s
-    for j in range(len(q) - 1):
-        if float(np.max(np.abs(q[j + 1] - q[j]))) > MAX_JOINT_STEP:
-            jump = math.degrees(float(np.max(np.abs(q[j + 1] - q[j]))))
+class _Refiner:
+    """Subdivides segments whose spheres move more than MAX_SPHERE_STEP or whose joints jump.
+
+    Holds the samples with their sphere centres, tool positions and ``det J`` (computed for
+    all samples of a round at once) so that nothing is computed twice.
+    """
+
+    def __init__(self, kin: ArmKinematics, config_at: _ConfigAt) -> None:
+        self.kin = kin
+        self.config_at = config_at
+
+    def run(
+        self, q: FloatArray, s: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``(q, s, centres, tool, det_J)`` of the refined samples ``q`` (k, nq) at path
+        parameters ``s`` (k,); :class:`PathError` if a joint jump remains after
+        MAX_SUBDIVISION rounds."""
+        kin = self.kin
+        centres, tool, det = kin.path_geometry(q)
+        for _ in range(MAX_SUBDIVISION):
+            chord = np.max(np.linalg.norm(centres[1:] - centres[:-1], axis=-1), axis=1)
+            jump = np.max(np.abs(q[1:] - q[:-1]), axis=1)
+            split = np.flatnonzero((chord > MAX_SPHERE_STEP) | (jump > MAX_JOINT_STEP))
+            if split.size == 0:
+                return q, s, centres, tool, det
+            sm = 0.5 * (s[split] + s[split + 1])
+            close = (jump[split] <= MAX_JOINT_STEP).tolist()
+            qm = np.stack(
+                [
+                    self.config_at.between(sv, q[j], q[j + 1], c)
+                    for sv, j, c in zip(sm.tolist(), split.tolist(), close, strict=True)
+                ]
+            )
+            cm, tm, dm = kin.path_geometry(qm)
+            at = split + 1
+            q = np.insert(q, at, qm, axis=0)
+            s = np.insert(s, at, sm)
+            centres = np.insert(centres, at, cm, axis=0)
+            tool = np.insert(tool, at, tm, axis=0)
+            det = np.insert(det, at, dm)
+        jump = np.max(np.abs(q[1:] - q[:-1]), axis=1)
+        bad = np.flatnonzero(jump > MAX_JOINT_STEP)
+        if bad.size:
+            j = int(bad[0])
             raise PathError(
-                f"joint jump of {jump:.0f} deg near "
+                f"joint jump of {math.degrees(float(jump[j])):.0f} deg near "
                 f"s = {s[j]:.2f}: the path crosses a singularity or flips branch"
             )
-    return q, s
+        return q, s, centres, tool, det
 
 
 class _ConfigAt:
@@ -174,8 +192,14 @@ class _ConfigAt:
     def __call__(self, s: float, seed: FloatArray) -> FloatArray:  # pragma: no cover - protocol
         raise NotImplementedError
 
+    def between(self, s: float, qa: FloatArray, qb: FloatArray, close: bool) -> FloatArray:
+        """Configuration at ``s`` between samples ``qa`` and ``qb`` (``close``: on one branch)."""
+        return self(s, qa)
+
 
 class _LinearConfigAt(_ConfigAt):
+    """IK along the straight tool line from ``X0`` to ``X1`` (slerped orientation)."""
+
     def __init__(self, kin: ArmKinematics, X0: FloatArray, X1: FloatArray) -> None:
         self.kin = kin
         self.p0 = X0[:3, 3].copy()
@@ -199,6 +223,31 @@ class _LinearConfigAt(_ConfigAt):
             )
         return res.q
 
+    def predicted(
+        self, s: float, prev: FloatArray, guess: FloatArray, prev_det: float | None = None
+    ) -> tuple[FloatArray, float | None]:
+        """IK at ``s`` started from ``guess`` (a prediction near ``prev``, the neighbouring
+        sample), and its ``det J``.
+
+        The result is kept only if it stays on ``prev``'s branch (no joint step larger than
+        MAX_JOINT_STEP, same sign of ``det J``, ``prev_det`` when the caller knows it), else
+        IK starts from ``prev`` itself, as it would without a prediction (then the returned
+        ``det J`` is None: not computed).
+        """
+        kin = self.kin
+        res = kin.ik(self.pose(s), guess)
+        if res.q is not None and float(np.abs(res.q - prev).max()) <= MAX_JOINT_STEP:
+            d0 = kin.jacobian_det(prev) if prev_det is None else prev_det
+            d1 = kin.jacobian_det(res.q)
+            if abs(d0) < SINGULAR_DET or abs(d1) < SINGULAR_DET or (d0 > 0) == (d1 > 0):
+                return res.q, d1
+        return self(s, prev), None
+
+    def between(self, s: float, qa: FloatArray, qb: FloatArray, close: bool) -> FloatArray:
+        if not close:
+            return self(s, qa)
+        return self.predicted(s, qa, 0.5 * (qa + qb))[0]
+
 
 def _checked_q_target(kin: ArmKinematics, q_target: FloatArray, X_target: FloatArray) -> FloatArray:
     """``q_target`` (rad) after checking that it puts the tool at ``X_target``; else PathError."""
@@ -214,37 +263,28 @@ def _checked_q_target(kin: ArmKinematics, q_target: FloatArray, X_target: FloatA
     return qt
 
 
-def _branch_sign(kin: ArmKinematics, q: FloatArray) -> int:
-    """Sign of ``det J`` at ``q`` (which IK branch it is on), 0 if singular or not a 6-joint arm."""
-    if kin.nq != 6:
-        return 0
-    J = pin.computeFrameJacobian(
-        kin.model, kin.data, q, kin.tool_frame_id, pin.ReferenceFrame.LOCAL
-    )
-    d = float(np.linalg.det(J))
-    if abs(d) < SINGULAR_DET:
-        return 0
-    return 1 if d > 0 else -1
-
-
-def _check_one_branch(kin: ArmKinematics, q: list[FloatArray], s: list[float]) -> None:
+def _check_one_branch(kin: ArmKinematics, det: FloatArray, s: FloatArray) -> None:
     """Refuse a sampled straight tool line whose samples lie on different IK branches.
 
-    Between branches lies a singular surface (``det J = 0``): following the line across it needs
+    ``det`` holds ``det J`` of every sample (0 for an arm with other than 6 joints).  Between
+    branches lies a singular surface (``det J = 0``): following the line across it needs
     unbounded joint speed (e.g. the wrist's R and T turning half a turn near B = 0), so the
     controller's 1-sample-per-period IK cannot track it, while 25 mm samples seeded by their
     neighbour can hop over it onto the other branch and look smooth.
     """
-    prev, prev_s = 0, s[0]
-    for qi, si in zip(q, s, strict=True):
-        b = _branch_sign(kin, qi)
-        if b and prev and b != prev:
-            raise PathError(
-                f"the straight tool line crosses a singularity between s = {prev_s:.2f} and "
-                f"s = {si:.2f}: the controller cannot follow it on one IK branch"
-            )
-        if b:
-            prev, prev_s = b, si
+    if kin.nq != 6:
+        return
+    sign = np.where(np.abs(det) < SINGULAR_DET, 0, np.sign(det)).astype(np.int64)
+    nz = np.flatnonzero(sign)
+    if nz.size < 2:
+        return
+    change = np.flatnonzero(sign[nz[1:]] != sign[nz[:-1]])
+    if change.size:
+        i = int(change[0])
+        raise PathError(
+            f"the straight tool line crosses a singularity between s = {s[nz[i]]:.2f} and "
+            f"s = {s[nz[i + 1]]:.2f}: the controller cannot follow it on one IK branch"
+        )
 
 
 def sweep_linear(
@@ -266,15 +306,24 @@ def sweep_linear(
     length = float(np.linalg.norm(cfg.p1 - cfg.p0))
     angle = float(np.linalg.norm(cfg.w))
     n = max(1, math.ceil(length / step - 1e-9), math.ceil(angle / ROTATION_STEP - 1e-9))
-    s_list = [float(v) for v in np.linspace(0.0, 1.0, n + 1)]
+    s_all = np.linspace(0.0, 1.0, n + 1)
     q_list = [np.asarray(q_start, dtype=np.float64)]
-    for sv in s_list[1:]:
-        q_list.append(cfg(sv, q_list[-1]))
+    last_det: float | None = None
+    for i, sv in enumerate(s_all[1:].tolist()):
+        prev = q_list[-1]
+        if i == 0:
+            q_list.append(cfg(sv, prev))
+            continue
+        # seeded by the previous samples extrapolated (linear, then quadratic): fewer IK
+        # iterations than from the previous sample itself
+        guess = 2.0 * prev - q_list[-2] if i == 1 else 3.0 * (prev - q_list[-2]) + q_list[-3]
+        qi, last_det = cfg.predicted(sv, prev, guess, last_det)
+        q_list.append(qi)
     if qt is not None:
         q_list[-1] = qt
-    q_list, s_list = _refine(kin, q_list, s_list, cfg)
-    _check_one_branch(kin, q_list, s_list)
-    return sweep_samples(kin, grid, np.stack(q_list), np.array(s_list), "linear", length)
+    q, s_arr, centres, tool, det = _Refiner(kin, cfg).run(np.stack(q_list), s_all)
+    _check_one_branch(kin, det, s_arr)
+    return sweep_samples(kin, grid, q, s_arr, "linear", length, centres, tool)
 
 
 class _JointConfigAt(_ConfigAt):
@@ -296,10 +345,9 @@ def sweep_joint(
     n = max(1, math.ceil(float(np.max(np.abs(q1 - q0))) / 0.05))
     s_list = [float(v) for v in np.linspace(0.0, 1.0, n + 1)]
     q_list = [cfg(sv, q0) for sv in s_list]
-    q_list, s_list = _refine(kin, q_list, s_list, cfg)
-    tool = np.stack([kin.fk(qi)[:3, 3] for qi in q_list])
+    q, s_arr, centres, tool, _ = _Refiner(kin, cfg).run(np.stack(q_list), np.array(s_list))
     length = float(np.sum(np.linalg.norm(np.diff(tool, axis=0), axis=1)))
-    return sweep_samples(kin, grid, np.stack(q_list), np.array(s_list), "joint", length)
+    return sweep_samples(kin, grid, q, s_arr, "joint", length, centres, tool)
 
 
 def sweep_rest(kin: ArmKinematics, grid: VoxelGrid, q: FloatArray) -> PathSweep:

@@ -114,3 +114,47 @@ def test_mask_and_contains() -> None:
     np.testing.assert_array_equal(
         grid.contains(np.array([[0.5, 0.5, 0.5], [1.5, 0.5, 0.5]])), [True, False]
     )
+
+
+def _segments_reference(
+    grid: VoxelGrid, centres: np.ndarray, seg_r: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Elements, first and last segment from :meth:`VoxelGrid.occupied_labelled`."""
+    k, n, _ = centres.shape
+    c = np.concatenate([centres[:-1], centres[1:]], axis=1).reshape(-1, 3)
+    lab, flat = grid.occupied_labelled(
+        c, np.repeat(seg_r, 2 * n), np.repeat(np.arange(k - 1, dtype=np.int64), 2 * n)
+    )
+    elements = np.unique(flat)
+    first = np.array([lab[flat == e].min() for e in elements], dtype=np.int64)
+    last = np.array([lab[flat == e].max() for e in elements], dtype=np.int64)
+    return elements, first, last
+
+
+@pytest.mark.parametrize("mask_limit", [1 << 23, 0])
+@given(st.data())
+@settings(max_examples=60, deadline=None)
+def test_occupied_segments_equals_labelled(mask_limit: int, data: st.DataObject) -> None:
+    """Per element the first and last segment, by the scratch mask and by sorting."""
+    import server.core.grid as grid_module
+
+    saved = grid_module.SEGMENT_MASK_LIMIT
+    grid_module.SEGMENT_MASK_LIMIT = mask_limit
+    try:
+        _check_segments(data)
+    finally:
+        grid_module.SEGMENT_MASK_LIMIT = saved
+
+
+def _check_segments(data: st.DataObject) -> None:
+    grid = data.draw(grids())
+    k = data.draw(st.integers(2, 6))
+    n = data.draw(st.integers(1, 5))
+    centres = _centres(data.draw, grid, k * n).reshape(k, n, 3)
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
+    seg_r = rng.uniform(0.001, 0.1, size=k - 1)
+    got = grid.occupied_segments(centres, seg_r)
+    want = _segments_reference(grid, centres, seg_r)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)
+        assert g.dtype == np.int64
