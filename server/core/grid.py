@@ -35,16 +35,15 @@ beyond it the pairs are sorted instead."""
 class Stencil:
     """Integer element offsets (k, 3) that can be within ``reach`` (m) of a point in a voxel.
 
-    ``shifted`` are the offsets plus one half (k, 3), ``shifted_sq`` their squared lengths and
-    ``minus2_shifted_t`` is ``-2 * shifted.T`` (3, k), all in voxel units: the squared distance
-    from a point at ``d`` in [0, 1)^3 inside voxel ``b`` to the centre of voxel ``b + o`` is
-    ``|o + 1/2 - d|²``.  ``span`` is the largest offset along any axis (voxels).
+    The squared distance from a point at ``d`` in [0, 1)^3 inside voxel ``b`` to the centre
+    of voxel ``b + o`` is ``|o + 1/2 - d|² = |d|² - 2 (o + 1/2)·d + |o + 1/2|²`` (voxel units),
+    one matrix product ``[d, |d|², 1] @ distance_matrix`` with ``distance_matrix`` (5, k).
+    ``span`` is the largest offset along any axis (voxels).
     """
 
     reach: float
     offsets: IntArray
-    shifted_sq: FloatArray = field(repr=False)
-    minus2_shifted_t: FloatArray = field(repr=False)
+    distance_matrix: FloatArray = field(repr=False)
     span: int
 
 
@@ -112,61 +111,56 @@ class VoxelGrid:
             keep = np.linalg.norm(off * self.size, axis=1) <= reach + self.r_wcms + 1e-12
             off = off[keep].astype(np.int64)
             sh = off.astype(np.float64) + 0.5
-            st = Stencil(
-                reach,
-                off,
-                np.einsum("ij,ij->i", sh, sh),
-                np.ascontiguousarray(-2.0 * sh.T),
-                int(np.max(np.abs(off))) if off.size else 0,
-            )
+            dm = np.empty((5, len(off)))
+            dm[:3] = -2.0 * sh.T
+            dm[3] = 1.0
+            dm[4] = np.einsum("ij,ij->i", sh, sh)
+            st = Stencil(reach, off, dm, int(np.max(np.abs(off))) if off.size else 0)
             if len(self._stencils) < 64:
                 self._stencils[key] = st
         return st
 
     def _hits(
-        self, centres: FloatArray, st: Stencil
+        self, centres: FloatArray, st: Stencil, layers: IntArray | None = None, layer_size: int = 0
     ) -> tuple[BoolArray | None, IntArray, FloatArray, _Box] | None:
         """Stencil distances of spheres to elements, indexed in a local box of voxels.
 
         Args:
             centres: sphere centres (n, 3) in W, m.
             st: the stencil of the largest reach asked for.
+            layers: optional layer (n,) per sphere: its local indices are shifted by
+                ``layer * layer_size`` (``layer_size`` 0: the box's element count), so that
+                one scratch mask can hold several layers of the box.
 
         Returns:
-            ``(keep, local, dist2, box)``: ``keep`` the spheres that can touch the grid at all
-            (a mask, or None when all can), ``local`` (n', k) the local flat index in ``box`` of
-            every stencil element of every kept sphere and ``dist2`` (n', k) its squared centre
-            distance in voxel units (compare with ``(reach / size)²``); None when no sphere can
-            touch the grid.
+            ``(keep, local, dist2, box)``: ``keep`` the spheres within ``st.reach`` of some
+            element centre (a mask, or None when all are), ``local`` (n', k) the local flat
+            index in ``box`` of every stencil element of every kept sphere and ``dist2`` (n', k)
+            its squared centre distance in voxel units (compare with ``(reach / size)²``); None
+            when no sphere can touch the grid.
         """
         inv = 1.0 / self.size
+        # spheres farther than the reach from every element centre touch nothing (exact test)
+        half = 0.5 * self.size
+        gap = centres - np.clip(centres, self.lo + half, self.hi - half)
+        far = np.einsum("ij,ij->i", gap, gap) > (st.reach + 1e-9) ** 2
+        keep: BoolArray | None = None
+        if np.any(far):
+            keep = ~far
+            if not np.any(keep):
+                return None
+            centres = centres[keep]
         rel = (centres - self.lo) * inv  # voxel units
         fb = np.floor(rel)
         base = fb.astype(np.int64)
         s = st.span
-        nx, ny, nz = self.shape
         bmin = base.min(axis=0).tolist()
         bmax = base.max(axis=0).tolist()
-        keep: BoolArray | None = None
-        if (
-            bmin[0] < -s
-            or bmin[1] < -s
-            or bmin[2] < -s
-            or bmax[0] >= nx + s
-            or bmax[1] >= ny + s
-            or bmax[2] >= nz + s
-        ):
-            # spheres whose voxel is more than `span` outside the grid cannot touch it
-            keep = np.all((base >= -s) & (base < np.array(self.shape) + s), axis=1)
-            if not np.any(keep):
-                return None
-            rel, fb, base = rel[keep], fb[keep], base[keep]
-            bmin = base.min(axis=0).tolist()
-            bmax = base.max(axis=0).tolist()
-        d = rel - fb  # position inside the voxel, [0, 1)^3
-        dist2 = d @ st.minus2_shifted_t
-        dist2 += st.shifted_sq
-        dist2 += np.einsum("ij,ij->i", d, d)[:, None]
+        aug = np.empty((len(rel), 5))
+        d = np.subtract(rel, fb, out=aug[:, :3])  # position inside the voxel, [0, 1)^3
+        aug[:, 3] = np.einsum("ij,ij->i", d, d)
+        aug[:, 4] = 1.0
+        dist2 = aug @ st.distance_matrix
         box = _Box(
             (bmin[0] - s, bmin[1] - s, bmin[2] - s),
             (
@@ -179,6 +173,9 @@ class VoxelGrid:
         corner = box.lo[0] * box.ext[1] * box.ext[2] + box.lo[1] * box.ext[2] + box.lo[2]
         lb = base @ ls
         lb -= corner
+        if layers is not None:
+            lay = layers if keep is None else layers[keep]
+            lb += lay * (layer_size or box.count)
         local = lb[:, None] + (st.offsets @ ls)[None, :]
         return keep, local, dist2, box
 
@@ -282,43 +279,42 @@ class VoxelGrid:
         empty = np.empty(0, dtype=np.int64)
         r = np.asarray(segment_radius, dtype=np.float64)
         st = self.stencil(float(np.max(r)))
-        got = self._hits(centres.reshape(-1, 3), st)
+        # layer j + 1 of the scratch mask holds segment j; layers 0 and k are padding that
+        # absorbs the (never selected) "segment before the first sample / after the last"
+        layers = np.repeat(np.arange(k, dtype=np.int64), n)
+        got = self._hits(centres.reshape(-1, 3), st, layers)
         if got is None:
             return empty, empty, empty
-        keep, local, dist2, box = got
+        keep, idx, dist2, box = got
         lim = (r + self.r_wcms) / self.size
         lim2 = lim * lim
-        # per sphere: the limits of the segment before (-1: none) and after its sample
-        before = np.repeat(np.concatenate([[-1.0], lim2]), n)
-        after = np.repeat(np.concatenate([lim2, [-1.0]]), n)
-        seg_before = np.repeat(np.arange(-1, segs, dtype=np.int64), n)
+        before = np.repeat(np.concatenate([[-1.0], lim2]), n)  # segment j - 1 of sample j
+        after = np.repeat(np.concatenate([lim2, [-1.0]]), n)  # segment j of sample j
         if keep is not None:
-            before, after, seg_before = before[keep], after[keep], seg_before[keep]
-        # (element, segment) pairs in an element-major mask: index local * segs + segment
-        idx = (local * segs) + seg_before[:, None]
-        if box.count * segs > SEGMENT_MASK_LIMIT:  # long move, fine grid: sort instead
+            before, after = before[keep], after[keep]
+        B = box.count
+        if B * (k + 1) > SEGMENT_MASK_LIMIT:  # long move, fine grid: sort instead
             key = intsets.unique(
-                np.concatenate([idx[dist2 <= before[:, None]], idx[dist2 <= after[:, None]] + 1])
+                np.concatenate([idx[dist2 <= before[:, None]], idx[dist2 <= after[:, None]] + B])
             )
-            loc, sg = np.divmod(key, segs)
+            sg, loc = np.divmod(key - B, B)  # segment-major keys: sort by element, then segment
+            key2 = intsets.unique(loc * segs + sg)
+            loc, sg = np.divmod(key2, segs)
             start = np.empty(loc.size, dtype=np.bool_)
             start[:1] = True
             np.not_equal(loc[1:], loc[:-1], out=start[1:])
             at = np.flatnonzero(start)
             cols, first = loc[at], sg[at]
             last = sg[np.append(at[1:], loc.size) - 1]
-            flat, inside = self._to_flat(cols, box)
-            if inside is not None:
-                return flat[inside], first[inside], last[inside]
-            return flat, first, last
-        mask = np.zeros(box.count * segs + 1, dtype=np.bool_)
-        mask[idx[dist2 <= before[:, None]]] = True
-        mask[idx[dist2 <= after[:, None]] + 1] = True
-        pairs = mask[:-1].reshape(box.count, segs)
-        cols = np.flatnonzero(pairs.any(axis=1))
-        sub = pairs[cols]
-        first = np.argmax(sub, axis=1).astype(np.int64)
-        last = (segs - 1 - np.argmax(sub[:, ::-1], axis=1)).astype(np.int64)
+        else:
+            mask = np.zeros((k + 1) * B, dtype=np.bool_)
+            mask[idx[dist2 <= before[:, None]]] = True
+            mask[idx[dist2 <= after[:, None]] + B] = True
+            S = mask[B : (segs + 1) * B].reshape(segs, B)
+            cols = np.flatnonzero(S.any(axis=0))
+            sub = S[:, cols]
+            first = np.argmax(sub, axis=0).astype(np.int64)
+            last = (segs - 1 - np.argmax(sub[::-1], axis=0)).astype(np.int64)
         flat, inside = self._to_flat(cols, box)
         if inside is not None:
             return flat[inside], first[inside], last[inside]

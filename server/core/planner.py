@@ -451,8 +451,9 @@ class Planner:
         if seg > rec.progress:
             rec.progress = seg
         if self.method.reserves and occ is not None:
-            keep = np.union1d(sweep.elements_from(rec.progress), occ)
-            self.table.keep_only(rec.index, keep)
+            self.table.keep_only(
+                rec.index, np.concatenate((sweep.elements_from(rec.progress), occ))
+            )
         return out
 
     def _check_standing(self, rec: ArmRecord, q: FloatArray) -> list[Action]:

@@ -31,6 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from protocol.commands import PtpMove
+from server.core import intsets
 from server.core.events import Action, Notify, Waiting
 from server.core.methods.base import Decision, Method
 from server.core.paths import PathError, PathSweep
@@ -180,8 +181,8 @@ class Allocation(Method):
         for w in waiters:
             sw = p.arms[w].head_sweep
             if sw is not None:
-                need.append(np.intersect1d(mine, sw.elements, assume_unique=True))
-        return np.unique(np.concatenate(need)) if need else np.empty(0, dtype=np.int64)
+                need.append(intsets.intersect(mine, sw.elements))
+        return intsets.unique(np.concatenate(need)) if need else np.empty(0, dtype=np.int64)
 
     def plan_step_aside(self, arm: int, waiters: list[int]) -> StepAside | None:
         """The step-aside of ``arm`` that frees what ``waiters`` need soonest, or None."""
@@ -210,7 +211,7 @@ class Allocation(Method):
                 if cell.ews_violation(arm, kin.sphere_centres(res.q)) is not None:
                     break
                 rest = cell.occupancy(arm, res.q)
-                left = int(np.intersect1d(rest, needed, assume_unique=True).size)
+                left = int(intsets.intersect(rest, needed).size)
                 dur = move_duration(dist, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
                 candidates.append((left, dur, float(di), X, res.q))
                 if left == 0:

@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from protocol.commands import PtpMove
+from server.core import intsets
 from server.core.methods.allocation import Allocation, prefix_sweep
 from server.core.methods.base import Decision
 from server.core.paths import PathError, PathSweep
@@ -96,7 +97,7 @@ class Lookahead(Allocation):
             if not (moving or earlier):
                 continue
             need.extend(self.needs_of(other))
-        return np.unique(np.concatenate(need)) if need else np.empty(0, dtype=np.int64)
+        return intsets.unique(np.concatenate(need)) if need else np.empty(0, dtype=np.int64)
 
     def decide(
         self, rec: ArmRecord, head: PtpMove, sweep: PathSweep | None, now: float
@@ -117,7 +118,7 @@ class Lookahead(Allocation):
             cell = self.planner.cell
             for w in range(w_max, 0, -1):
                 rest = cell.occupancy(rec.index, sweep.q[w])
-                if avoid.size and np.intersect1d(rest, avoid, assume_unique=True).size:
+                if intsets.intersects(rest, avoid):
                     continue
                 part = prefix_sweep(sweep, w)
                 move = self.planner.planned_move(rec, part.q[-1], "wp", "W")

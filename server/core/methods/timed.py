@@ -36,6 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from protocol.commands import Dwell, Gripper, PtpMove, TaskEnd
+from server.core import intsets
 from server.core.methods.allocation import prefix_sweep
 from server.core.methods.base import Decision
 from server.core.methods.lookahead import Lookahead
@@ -182,7 +183,7 @@ class Timed(Lookahead):
                     + FEEDBACK_LAG_S
                 )
                 out[j] = max(out[j], when)
-        out[np.isin(elements, final_rest)] = math.inf
+        out[intsets.member(elements, final_rest)] = math.inf
         return out
 
     def _expected_free(self, rec: ArmRecord, elements: IntArray, now: float) -> float:
@@ -206,7 +207,7 @@ class Timed(Lookahead):
             if other.index == rec.index or other.q is None:
                 continue
             need.extend(self.needs_of(other))
-        return np.unique(np.concatenate(need)) if need else np.empty(0, dtype=np.int64)
+        return intsets.unique(np.concatenate(need)) if need else np.empty(0, dtype=np.int64)
 
     def decide(
         self, rec: ArmRecord, head: PtpMove, sweep: PathSweep | None, now: float
@@ -240,7 +241,7 @@ class Timed(Lookahead):
         best: tuple[float, int] | None = None
         for w in range(w_max, 0, -1):
             rest = p.cell.occupancy(rec.index, sweep.q[w])
-            if avoid.size and np.intersect1d(rest, avoid, assume_unique=True).size:
+            if intsets.intersects(rest, avoid):
                 continue
             rem = blocked_last >= w
             t_rem = float(np.max(free_at[rem])) if np.any(rem) else now

@@ -116,6 +116,9 @@ class PlannerMachine(RuleBasedStateMachine):
             return
         owner = self.planner.table.owner
         held = [set(self.planner.reservation(a).tolist()) for a in self.arm_names]
+        for i, name in enumerate(self.arm_names):  # the per-arm index matches the owner array
+            index = self.planner.arm(name).index
+            assert held[i] == set(np.flatnonzero(owner == index).tolist())
         for i in range(len(held)):
             for j in range(i + 1, len(held)):
                 assert not (held[i] & held[j])
