@@ -170,6 +170,10 @@ class CellModel:
         signed = centres[:, :2] @ normals.T - offsets  # (n, others); > 0: the other's side
         return np.asarray(np.greater(signed.T, -r) & ~inside)
 
+    def cached_occupancy(self, arm: int, q: FloatArray) -> IntArray | None:
+        """:meth:`occupancy` of ``arm`` at ``q`` if it is cached, else None (nothing computed)."""
+        return self._occ_cache.get((arm, np.asarray(q, dtype=np.float64).tobytes()))
+
     def ews_violation(self, arm: int, centres: FloatArray) -> str | None:
         """Why spheres (n, 3) of ``arm`` reach into another arm's EWS, or None if they do not.
 

@@ -76,6 +76,8 @@ class VoxelGrid:
         self.r_wcms = math.sqrt(3.0) / 2.0 * self.size
         """Radius (m) of an element's circumscribed sphere (WCMS)."""
         self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], dtype=np.int64)
+        self._first_centre = self.lo + 0.5 * self.size
+        self._last_centre = self.hi - 0.5 * self.size
         self._stencils: dict[float, Stencil] = {}
         self._centres: FloatArray | None = None
 
@@ -141,13 +143,12 @@ class VoxelGrid:
         """
         inv = 1.0 / self.size
         # spheres farther than the reach from every element centre touch nothing (exact test)
-        half = 0.5 * self.size
-        gap = centres - np.clip(centres, self.lo + half, self.hi - half)
+        gap = centres - np.minimum(np.maximum(centres, self._first_centre), self._last_centre)
         far = np.einsum("ij,ij->i", gap, gap) > (st.reach + 1e-9) ** 2
         keep: BoolArray | None = None
-        if np.any(far):
+        if far.any():
             keep = ~far
-            if not np.any(keep):
+            if not keep.any():
                 return None
             centres = centres[keep]
         rel = (centres - self.lo) * inv  # voxel units
@@ -204,20 +205,50 @@ class VoxelGrid:
         return flat, inside
 
     def occupied(self, centres: FloatArray, radius: float) -> IntArray:
-        """Sorted unique flat indices of elements occupied by spheres (n, 3) of ``radius`` (m)."""
+        """Sorted unique flat indices of elements occupied by spheres (n, 3) of ``radius`` (m).
+
+        The candidates are marked in a scratch mask over the box of voxels the spheres can
+        reach (not the whole grid), so the cost depends on the spheres, not on the grid size.
+        """
+        return self.occupied_two(centres, radius, None)[0]
+
+    def occupied_two(
+        self, centres: FloatArray, radius: float, radius2: float | None
+    ) -> tuple[IntArray, IntArray]:
+        """:meth:`occupied` of spheres (n, 3) at ``radius`` and at ``radius2 >= radius`` (m)
+        from one stencil pass (the second result is empty when ``radius2`` is None)."""
+        empty = np.empty(0, dtype=np.int64)
         c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
         if c.size == 0:
-            return np.empty(0, dtype=np.int64)
-        st = self.stencil(radius)
+            return empty, empty
+        st = self.stencil(radius if radius2 is None else max(radius, radius2))
         got = self._hits(c, st)
         if got is None:
-            return np.empty(0, dtype=np.int64)
+            return empty, empty
         _, local, dist2, box = got
-        lim = st.reach / self.size
+        lim = (radius + self.r_wcms) / self.size
+        first = self._box_elements(local[dist2 <= lim * lim], box)
+        if radius2 is None:
+            return first, empty
+        lim2 = (radius2 + self.r_wcms) / self.size
+        return first, self._box_elements(local[dist2 <= lim2 * lim2], box)
+
+    def _box_elements(self, local: IntArray, box: _Box) -> IntArray:
+        """Sorted unique grid flat indices of local indices (any order, repeats) of ``box``."""
         mask = np.zeros(box.count, dtype=np.bool_)
-        mask[local[dist2 <= lim * lim]] = True
-        flat, inside = self._to_flat(np.flatnonzero(mask), box)
-        return flat if inside is None else flat[inside]
+        mask[local] = True
+        # the part of the box inside the grid, as (ix, iy, iz) in C order: sorted flat indices
+        (x0, y0, z0), (ex, ey, ez) = box.lo, box.ext
+        nx, ny, nz = self.shape
+        cx, cy, cz = max(0, -x0), max(0, -y0), max(0, -z0)
+        sub = mask.reshape(ex, ey, ez)[
+            cx : min(ex, nx - x0), cy : min(ey, ny - y0), cz : min(ez, nz - z0)
+        ]
+        ix, iy, iz = np.nonzero(sub)
+        flat = ix * (ny * nz)
+        flat += iy * nz
+        flat += iz + ((x0 + cx) * ny + (y0 + cy)) * nz + (z0 + cz)
+        return np.asarray(flat, dtype=np.int64)
 
     def occupied_labelled(
         self, centres: FloatArray, radii: FloatArray, labels: IntArray

@@ -29,12 +29,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 from protocol.commands import Command, ControllerCommand, Dwell, Gripper, Origin, PtpMove, TaskEnd
+from server.core import intsets
 from server.core.arm_state import Trigger, transition
 from server.core.cell_model import CellModel, OutOfWorkspace
 from server.core.events import (
@@ -55,6 +57,7 @@ from server.core.events import (
     Waiting,
 )
 from server.core.paths import PathError, PathSweep
+from server.core.probe import OccupancyProbe
 from server.core.reservations import ReservationTable
 
 if TYPE_CHECKING:
@@ -136,6 +139,10 @@ class Planner:
         self.draining = False
         self.stale_after = self.timing.stale_feedback_s
         """Feedback older than this (s of planner time) holds the arm's releases."""
+        self._fb_probe = OccupancyProbe(cell)
+        """Occupancy proofs for reported positions (one anchor per arm)."""
+        self._truth_probe = OccupancyProbe(cell)
+        """... and for the configurations :meth:`check_invariants` is given."""
         method.attach(self)
 
     # ================================================================ public API
@@ -347,8 +354,9 @@ class Planner:
             q = q_actual.get(rec.name) if q_actual is not None else rec.q
             if q is None:
                 continue
-            occ = self.cell.occupancy(rec.index, q)
-            if not self.table.contains(rec.index, occ):
+            arm = rec.index
+            occ = self._truth_probe.occupancy_unless(arm, q, partial(self.table.contains, arm))
+            if occ is not None and not self.table.contains(arm, occ):
                 o = self.table.owner[occ]
                 bad = occ[o != rec.index]
                 problems.append(
@@ -440,8 +448,19 @@ class Planner:
         sweep = rec.inflight_sweep
         assert sweep is not None
         seg, dist = _locate(sweep.q, q, rec.progress)
-        occ = self.cell.occupancy(rec.index, q) if self.method.reserves else None
-        inside = occ is None or self.table.contains(rec.index, occ)
+        arm = rec.index
+        table = self.table
+        rest = sweep.elements_from(max(rec.progress, seg))
+        occ: IntArray | None = None
+        inside = True
+        if self.method.reserves:
+
+            def proof(grown: IntArray) -> bool:  # within the rest of the sweep, and held
+                return bool(intsets.member(grown, rest).all()) and table.contains(arm, grown)
+
+            # None: the occupancy at q is proved inside the rest of the sweep (so also held)
+            occ = self._fb_probe.occupancy_unless(arm, q, proof)
+            inside = occ is None or table.contains(arm, occ)
         if dist > OFF_PATH_TOLERANCE or not inside:
             rec.disagree += 1
             if not inside or rec.disagree >= DISAGREE_LIMIT:
@@ -450,10 +469,8 @@ class Planner:
         rec.disagree = 0
         if seg > rec.progress:
             rec.progress = seg
-        if self.method.reserves and occ is not None:
-            self.table.keep_only(
-                rec.index, np.concatenate((sweep.elements_from(rec.progress), occ))
-            )
+        if self.method.reserves:
+            table.keep_only(arm, rest if occ is None else np.concatenate((rest, occ)))
         return out
 
     def _check_standing(self, rec: ArmRecord, q: FloatArray) -> list[Action]:
