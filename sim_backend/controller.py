@@ -159,6 +159,16 @@ class EmulatedController:
         return len(self._queue)
 
     @property
+    def planned_path(self) -> FloatArray | None:
+        """Joint samples (n, nq), rad, of the command executing now, one per sampling instant
+        from its first (read-only), or None when idle: what :attr:`q` will be, in advance."""
+        if self._current is None:
+            return None
+        samples = self._current.samples
+        samples.setflags(write=False)
+        return samples
+
+    @property
     def current_command(self) -> ControllerCommand | None:
         """The command executing now, if any."""
         return None if self._current is None else self._current.cmd

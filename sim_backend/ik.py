@@ -14,7 +14,9 @@ Units: m, rad.
 
 from __future__ import annotations
 
+import importlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -25,6 +27,28 @@ from robots.description import TOOL_FRAME, RobotDescription
 from sim_backend.trajectory import rotation_log
 
 FloatArray = npt.NDArray[np.float64]
+
+
+def _raw_solve() -> Callable[[FloatArray, FloatArray], FloatArray]:
+    """``A^-1 b`` for one square, well-conditioned system through the gufunc behind
+    ``np.linalg.solve`` (private but present in NumPy 1.x and 2.x): ~1 µs instead of ~10 µs of
+    argument checks.  Falls back to ``np.linalg.solve``."""
+    try:
+        solve1 = importlib.import_module("numpy.linalg._umath_linalg").solve1
+    except (ImportError, AttributeError):  # pragma: no cover - other NumPy builds
+
+        def fallback(a: FloatArray, b: FloatArray) -> FloatArray:
+            return np.asarray(np.linalg.solve(a, b), dtype=np.float64)
+
+        return fallback
+
+    def solve(a: FloatArray, b: FloatArray) -> FloatArray:
+        return np.asarray(solve1(a, b, signature="dd->d"), dtype=np.float64)
+
+    return solve
+
+
+_solve = _raw_solve()
 
 POSITION_TOLERANCE = 1e-6
 """IK converged when the tool position error is below this (m); far below the 0.5 mm a path
@@ -174,7 +198,7 @@ class ArmKinematics:
             J = self._J
             J[:3] = self._jacp
             J[3:] = self._jacr
-            dq = J.T @ np.linalg.solve(J @ J.T + lam2 * self._eye6, e)
+            dq = J.T @ _solve(J @ J.T + lam2 * self._eye6, e)  # damped: never singular
             step = float(np.max(np.abs(dq)))
             if step > MAX_STEP:
                 dq *= MAX_STEP / step

@@ -192,6 +192,11 @@ class LockstepSim:
         """True when no controller is busy."""
         return not any(c.busy for c in self.controllers.values())
 
+    def planned_path(self, arm: str) -> FloatArray | None:
+        """Joint samples (rad) ``arm``'s controller will report for the command it executes now,
+        one per sampling instant (read-only), or None when it is idle."""
+        return self.controllers[arm].planned_path
+
     def tool_pose(self, arm: str) -> FloatArray:
         """``arm``'s tool pose ``X_WT`` (4x4, m, in W) at the last instant."""
         return self.controllers[arm].tool_pose()
@@ -253,6 +258,9 @@ class LockstepSim:
 
     def _ground_truth(self, t: float, out: list[tuple[float, int, SimEvent]]) -> None:
         stats = self.stats
+        if self._far_apart():
+            self._in_contact = set()
+            return
         contacts = self.scene.collisions()
         touching: dict[tuple[str, str], tuple[float, str, str]] = {}
         for c in contacts:
@@ -275,6 +283,17 @@ class LockstepSim:
                 stats.min_clearance_m = d
                 stats.min_clearance_t = t
                 stats.min_clearance_pair = pair
+
+    def _far_apart(self) -> bool:
+        """True when no pair of arms can touch nor come closer than its closest approach so
+        far (nor within twice ``distmax``: the margin of a geom pair), by the scene's bounding
+        spheres: then the exact query cannot change any statistic and is skipped."""
+        pair_min = self.stats.pair_min_clearance_m
+        cap = 2.0 * self.scene.distmax
+        limits = np.array(
+            [max(0.0, min(pair_min.get(pair, math.inf), cap)) for pair in self.scene.pairs]
+        )
+        return not self.scene.any_pair_within(limits)
 
     def _measure(self, arm: str, q: FloatArray, t: float) -> None:
         faults = self.faults

@@ -44,6 +44,9 @@ DEFAULT_DISTMAX = 1.0
 reports ``inf``.  1 m covers any two arms of the paper's cell, whose bases are 0.5 m apart."""
 
 _ALL_BITS = (1 << 31) - 1  # contype/conaffinity are 32-bit signed ints in MuJoCo
+BROADPHASE_PIECES = 6
+"""Spheres per capsule in :meth:`CellScene.any_pair_within` (each adds half a piece, at most
+~25 mm for the arms' 300 mm links, to the capsule radius)."""
 
 
 @dataclass(frozen=True)
@@ -126,6 +129,37 @@ class CellScene:
         self._geom_arm = geom_arm
         self._geom_name = tuple(str(m.geom(g).name).split("/", 1)[-1] for g in range(m.ngeom))
         self._dirty = True
+        self._kinematics_dirty = True
+        # broadphase: every cross-arm pair of collision geoms, grouped by pair of arms
+        collide = np.flatnonzero((geom_arm >= 0) & (m.geom_contype != 0))
+        ga, gb, pair = [], [], []
+        self.pairs: tuple[tuple[str, str], ...] = tuple(
+            (self.arm_names[i], self.arm_names[j])
+            for i in range(len(self.arm_names))
+            for j in range(i + 1, len(self.arm_names))
+        )
+        for p_i, (a, b) in enumerate(self.pairs):
+            ia, ib = self.arm_names.index(a), self.arm_names.index(b)
+            for g1 in collide[geom_arm[collide] == ia]:
+                for g2 in collide[geom_arm[collide] == ib]:
+                    ga.append(int(g1))
+                    gb.append(int(g2))
+                    pair.append(p_i)
+        self._bp_a = np.asarray(ga, dtype=np.int64)
+        self._bp_b = np.asarray(gb, dtype=np.int64)
+        self._bp_pair = np.asarray(pair, dtype=np.int64)
+        rb = np.asarray(m.geom_rbound, dtype=np.float64)
+        self._bp_r = rb[self._bp_a] + rb[self._bp_b]
+        # finer bounds: each capsule as BROADPHASE_PIECES spheres along its axis, each holding
+        # its piece (radius + half a piece); other geoms as their bounding sphere
+        k = BROADPHASE_PIECES
+        half = np.zeros(m.ngeom)
+        radius = rb.copy()
+        caps = np.asarray(m.geom_type) == int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+        half[caps] = np.asarray(m.geom_size)[caps, 1]
+        radius[caps] = np.asarray(m.geom_size)[caps, 0] + half[caps] / k
+        self._piece_offset = half[:, None] * ((2.0 * np.arange(k) + 1.0) / k - 1.0)  # (ngeom, k)
+        self._piece_radius = radius
 
     def nq(self, arm: str) -> int:
         """Number of joints of ``arm``."""
@@ -138,6 +172,7 @@ class CellScene:
             raise ValueError(f"q for {arm!r} must have shape {adr.shape}, got {np.shape(q)}")
         self.data.qpos[adr] = q
         self._dirty = True
+        self._kinematics_dirty = True
 
     def q(self, arm: str) -> FloatArray:
         """Current configuration of ``arm`` in the scene (rad)."""
@@ -145,9 +180,34 @@ class CellScene:
 
     def _update(self) -> None:
         if self._dirty:
-            mujoco.mj_kinematics(self.model, self.data)
+            if self._kinematics_dirty:
+                mujoco.mj_kinematics(self.model, self.data)
+                self._kinematics_dirty = False
             mujoco.mj_collision(self.model, self.data)
             self._dirty = False
+
+    def any_pair_within(self, limits: FloatArray) -> bool:
+        """False only if every pair of arms (:attr:`pairs` order) is provably farther apart than
+        its limit in ``limits`` (m): bounding spheres of the geoms first, then of the pieces of
+        the capsules that are still candidates.  Kinematics only, no narrow phase."""
+        if self._kinematics_dirty:
+            mujoco.mj_kinematics(self.model, self.data)
+            self._kinematics_dirty = False
+        if self._bp_a.size == 0:
+            return False
+        x = self.data.geom_xpos
+        d = x[self._bp_a] - x[self._bp_b]
+        lim = limits[self._bp_pair]
+        near = np.sqrt(np.einsum("ij,ij->i", d, d)) - self._bp_r <= lim
+        if not near.any():
+            return False
+        ga, gb, lim = self._bp_a[near], self._bp_b[near], lim[near]
+        axis = self.data.geom_xmat.reshape(-1, 3, 3)[:, :, 2]  # capsule axes in W
+        pa = x[ga, None, :] + self._piece_offset[ga, :, None] * axis[ga, None, :]
+        pb = x[gb, None, :] + self._piece_offset[gb, :, None] * axis[gb, None, :]
+        diff = pa[:, :, None, :] - pb[:, None, :, :]
+        dist = np.sqrt(np.einsum("mabi,mabi->mab", diff, diff)).min(axis=(1, 2))
+        return bool(np.any(dist - self._piece_radius[ga] - self._piece_radius[gb] <= lim))
 
     def _contact_arrays(self) -> tuple[FloatArray, IntArray]:
         self._update()

@@ -66,9 +66,7 @@ class CellModel:
             kin.tracking_margin = config.workspace.tracking_margin_mm * MM
             qs = rng.uniform(kin.q_lower, kin.q_upper, size=(REACH_SAMPLES, kin.nq))
             base = a.X_WB[:3, 3]
-            reach = max(
-                float(np.max(np.linalg.norm(kin.sphere_centres(q) - base, axis=1))) for q in qs
-            )
+            reach = float(np.max(np.linalg.norm(kin.sphere_centres_batch(qs) - base, axis=2)))
             home = a.home_q if a.home_q is not None else np.zeros(kin.nq)
             if home.shape != (kin.nq,):
                 raise ValueError(f"arms.{i}.home_q_deg: expected {kin.nq} joint values")

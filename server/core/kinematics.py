@@ -72,6 +72,9 @@ IK_POSITION_TOL = 1e-5
 IK_ROTATION_TOL = 1e-4
 """... and orientation error below 0.1 mrad."""
 IK_MAX_ITER = 100
+PREFETCH_LIMIT = 20000
+"""Configurations :meth:`ArmKinematics.prefetch_sphere_centres` keeps (200 s of a 10 ms
+controller; ~13 MB for 28 spheres)."""
 IK_DAMPING = 1e-6
 
 
@@ -131,6 +134,7 @@ class ArmKinematics:
         self.chain: SerialChain | None = SerialChain.from_model(self.model, self.X_WB)
         """Batched FK of the arm placed in W, or None (then the batch methods loop)."""
         self._damping = IK_DAMPING * np.eye(6)
+        self._prefetched: dict[bytes, FloatArray] = {}
 
     # ----------------------------------------------------------------- forward
     def within_limits(self, q: FloatArray, tol: float = 1e-9) -> bool:
@@ -144,8 +148,28 @@ class ArmKinematics:
         X = self._oMb * oMf
         return np.asarray(X.homogeneous, dtype=np.float64)
 
+    def prefetch_sphere_centres(self, qs: FloatArray) -> None:
+        """Compute the sphere centres of configurations ``qs`` (k, nq), rad, in one batch, for
+        :meth:`sphere_centres` to return when asked for exactly one of them (the samples of a
+        motion known in advance, e.g. a simulated controller's).  Replaces the previous batch;
+        at most :data:`PREFETCH_LIMIT` configurations are kept."""
+        qs = np.ascontiguousarray(qs, dtype=np.float64).reshape(-1, self.nq)[:PREFETCH_LIMIT]
+        centres = self.sphere_centres_batch(qs)
+        centres.setflags(write=False)
+        self._prefetched = {q.tobytes(): c for q, c in zip(qs, centres, strict=True)}
+
+    def prefetched_centres(self, q: FloatArray) -> FloatArray | None:
+        """The prefetched sphere centres (n, 3), W, m, of exactly ``q``, or None."""
+        if not self._prefetched:
+            return None
+        return self._prefetched.get(np.asarray(q, dtype=np.float64).tobytes())
+
     def sphere_centres(self, q: FloatArray) -> FloatArray:
         """LMS sphere centres (n, 3) in W (m) at configuration ``q``."""
+        if self._prefetched:
+            hit = self._prefetched.get(np.asarray(q, dtype=np.float64).tobytes())
+            if hit is not None:
+                return hit
         pin.forwardKinematics(self.model, self.data, q)
         H = np.array([M.homogeneous for M in self.data.oMi])
         p_B = (H[self._sphere_joint, :3] @ self._sphere_local_h[:, :, None])[:, :, 0]

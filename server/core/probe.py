@@ -87,11 +87,12 @@ class OccupancyProbe:
         if cached is not None:
             return cached
         a = self._anchor.get(arm)
-        centres: FloatArray | None = None
+        kin = cell.arms[arm].kin
+        centres = kin.prefetched_centres(q)
         if a is not None:
-            bound = float((self._L[arm] @ np.abs(q - a.q)).max())
-            if bound > self.margin:
-                centres = cell.arms[arm].kin.sphere_centres(q)
+            if centres is None and float((self._L[arm] @ np.abs(q - a.q)).max()) > self.margin:
+                centres = kin.sphere_centres(q)  # the joint-space bound is not enough: measure
+            if centres is not None:
                 d = centres - a.centres
                 if float(np.einsum("ij,ij->i", d, d).max()) > self.margin * self.margin:
                     a = None
@@ -99,7 +100,6 @@ class OccupancyProbe:
             if proof(a.grown):
                 return None
             return cell.occupancy(arm, q)
-        kin = cell.arms[arm].kin
         if centres is None:
             centres = kin.sphere_centres(q)
         occ, grown = cell.grid.occupied_two(centres, kin.lms.radius, kin.lms.radius + self.margin)

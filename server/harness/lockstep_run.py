@@ -154,6 +154,9 @@ def run_programs(
                 seq = round(ev.t_measured / dt) + 1
                 handle(planner.feedback(ev.arm, ev.q, now, seq=seq), now)
             elif isinstance(ev, sim_events.Started):
+                path = sim.planned_path(ev.arm)
+                if path is not None and len(path):  # its true configurations, in one batch
+                    cell.arms[cell.arm_index(ev.arm)].kin.prefetch_sphere_centres(path)
                 lab, origin = labels.get((ev.arm, ev.cmd_id), (ev.cmd_id, "app"))
                 open_box[ev.arm] = (ev.cmd_id, ev.t_start)
             elif isinstance(ev, sim_events.Done):

@@ -188,3 +188,44 @@ def test_forty_seconds_of_two_arms_run_fast(
     assert sim.busy("arm1") and sim.busy("arm2")
     print(f"40 s of two arms: {wall:.3f} s wall, {40.0 / wall:.0f}x real time")
     assert wall < 4.0
+
+
+@pytest.mark.parametrize("collide", [False, True])
+def test_broadphase_skips_change_no_statistic(
+    paper_cell: CellConfig,
+    q_c11: dict[str, FloatArray],
+    collide: bool,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Skipping the exact query when the bounding spheres prove the arms apart leaves every
+    event and statistic as the exact query at every step gives them."""
+
+    def run() -> tuple[list[SimEvent], dict[str, object]]:
+        sim = LockstepSim(paper_cell, q_c11)
+        if collide:
+            sim.send("arm1", PtpMove("C12", X_WT=table3_pose("arm1", "C12")), 0.0)
+            sim.send("arm2", PtpMove("C22", X_WT=table3_pose("arm2", "C22")), 0.0)
+        else:
+            send_table3(sim, repeats=1)
+        events = sim.advance(25.0)
+        st = sim.stats
+        return events, {
+            k: getattr(st, k)
+            for k in (
+                "collisions",
+                "collision_steps",
+                "max_penetration_m",
+                "min_clearance_m",
+                "min_clearance_t",
+                "min_clearance_pair",
+                "pair_min_clearance_m",
+            )
+        }
+
+    fast = run()
+    from sim_backend.scene import CellScene
+
+    monkeypatch.setattr(CellScene, "any_pair_within", lambda self, limits: True)
+    exact = run()
+    assert [event_key(e) for e in fast[0]] == [event_key(e) for e in exact[0]]
+    assert fast[1] == exact[1]
