@@ -258,10 +258,7 @@ class LockstepSim:
 
     def _ground_truth(self, t: float, out: list[tuple[float, int, SimEvent]]) -> None:
         stats = self.stats
-        if self._far_apart():
-            self._in_contact = set()
-            return
-        contacts = self.scene.collisions()
+        contacts, distances = self.scene.ground_truth()
         touching: dict[tuple[str, str], tuple[float, str, str]] = {}
         for c in contacts:
             pair = (c.arm_a, c.arm_b)
@@ -276,24 +273,13 @@ class LockstepSim:
         self._in_contact = set(touching)
         if touching:
             stats.collision_steps += 1
-        for pair, d in self.scene.pair_distances().items():
+        for pair, d in distances.items():
             if d < stats.pair_min_clearance_m.get(pair, math.inf):
                 stats.pair_min_clearance_m[pair] = d
             if d < stats.min_clearance_m:
                 stats.min_clearance_m = d
                 stats.min_clearance_t = t
                 stats.min_clearance_pair = pair
-
-    def _far_apart(self) -> bool:
-        """True when no pair of arms can touch nor come closer than its closest approach so
-        far (nor within twice ``distmax``: the margin of a geom pair), by the scene's bounding
-        spheres: then the exact query cannot change any statistic and is skipped."""
-        pair_min = self.stats.pair_min_clearance_m
-        cap = 2.0 * self.scene.distmax
-        limits = np.array(
-            [max(0.0, min(pair_min.get(pair, math.inf), cap)) for pair in self.scene.pairs]
-        )
-        return not self.scene.any_pair_within(limits)
 
     def _measure(self, arm: str, q: FloatArray, t: float) -> None:
         faults = self.faults

@@ -44,9 +44,6 @@ DEFAULT_DISTMAX = 1.0
 reports ``inf``.  1 m covers any two arms of the paper's cell, whose bases are 0.5 m apart."""
 
 _ALL_BITS = (1 << 31) - 1  # contype/conaffinity are 32-bit signed ints in MuJoCo
-BROADPHASE_PIECES = 6
-"""Spheres per capsule in :meth:`CellScene.any_pair_within` (each adds half a piece, at most
-~25 mm for the arms' 300 mm links, to the capsule radius)."""
 
 
 @dataclass(frozen=True)
@@ -129,37 +126,6 @@ class CellScene:
         self._geom_arm = geom_arm
         self._geom_name = tuple(str(m.geom(g).name).split("/", 1)[-1] for g in range(m.ngeom))
         self._dirty = True
-        self._kinematics_dirty = True
-        # broadphase: every cross-arm pair of collision geoms, grouped by pair of arms
-        collide = np.flatnonzero((geom_arm >= 0) & (m.geom_contype != 0))
-        ga, gb, pair = [], [], []
-        self.pairs: tuple[tuple[str, str], ...] = tuple(
-            (self.arm_names[i], self.arm_names[j])
-            for i in range(len(self.arm_names))
-            for j in range(i + 1, len(self.arm_names))
-        )
-        for p_i, (a, b) in enumerate(self.pairs):
-            ia, ib = self.arm_names.index(a), self.arm_names.index(b)
-            for g1 in collide[geom_arm[collide] == ia]:
-                for g2 in collide[geom_arm[collide] == ib]:
-                    ga.append(int(g1))
-                    gb.append(int(g2))
-                    pair.append(p_i)
-        self._bp_a = np.asarray(ga, dtype=np.int64)
-        self._bp_b = np.asarray(gb, dtype=np.int64)
-        self._bp_pair = np.asarray(pair, dtype=np.int64)
-        rb = np.asarray(m.geom_rbound, dtype=np.float64)
-        self._bp_r = rb[self._bp_a] + rb[self._bp_b]
-        # finer bounds: each capsule as BROADPHASE_PIECES spheres along its axis, each holding
-        # its piece (radius + half a piece); other geoms as their bounding sphere
-        k = BROADPHASE_PIECES
-        half = np.zeros(m.ngeom)
-        radius = rb.copy()
-        caps = np.asarray(m.geom_type) == int(mujoco.mjtGeom.mjGEOM_CAPSULE)
-        half[caps] = np.asarray(m.geom_size)[caps, 1]
-        radius[caps] = np.asarray(m.geom_size)[caps, 0] + half[caps] / k
-        self._piece_offset = half[:, None] * ((2.0 * np.arange(k) + 1.0) / k - 1.0)  # (ngeom, k)
-        self._piece_radius = radius
 
     def nq(self, arm: str) -> int:
         """Number of joints of ``arm``."""
@@ -172,7 +138,6 @@ class CellScene:
             raise ValueError(f"q for {arm!r} must have shape {adr.shape}, got {np.shape(q)}")
         self.data.qpos[adr] = q
         self._dirty = True
-        self._kinematics_dirty = True
 
     def q(self, arm: str) -> FloatArray:
         """Current configuration of ``arm`` in the scene (rad)."""
@@ -180,34 +145,9 @@ class CellScene:
 
     def _update(self) -> None:
         if self._dirty:
-            if self._kinematics_dirty:
-                mujoco.mj_kinematics(self.model, self.data)
-                self._kinematics_dirty = False
+            mujoco.mj_kinematics(self.model, self.data)
             mujoco.mj_collision(self.model, self.data)
             self._dirty = False
-
-    def any_pair_within(self, limits: FloatArray) -> bool:
-        """False only if every pair of arms (:attr:`pairs` order) is provably farther apart than
-        its limit in ``limits`` (m): bounding spheres of the geoms first, then of the pieces of
-        the capsules that are still candidates.  Kinematics only, no narrow phase."""
-        if self._kinematics_dirty:
-            mujoco.mj_kinematics(self.model, self.data)
-            self._kinematics_dirty = False
-        if self._bp_a.size == 0:
-            return False
-        x = self.data.geom_xpos
-        d = x[self._bp_a] - x[self._bp_b]
-        lim = limits[self._bp_pair]
-        near = np.sqrt(np.einsum("ij,ij->i", d, d)) - self._bp_r <= lim
-        if not near.any():
-            return False
-        ga, gb, lim = self._bp_a[near], self._bp_b[near], lim[near]
-        axis = self.data.geom_xmat.reshape(-1, 3, 3)[:, :, 2]  # capsule axes in W
-        pa = x[ga, None, :] + self._piece_offset[ga, :, None] * axis[ga, None, :]
-        pb = x[gb, None, :] + self._piece_offset[gb, :, None] * axis[gb, None, :]
-        diff = pa[:, :, None, :] - pb[:, None, :, :]
-        dist = np.sqrt(np.einsum("mabi,mabi->mab", diff, diff)).min(axis=(1, 2))
-        return bool(np.any(dist - self._piece_radius[ga] - self._piece_radius[gb] <= lim))
 
     def _contact_arrays(self) -> tuple[FloatArray, IntArray]:
         self._update()
@@ -217,9 +157,19 @@ class CellScene:
         c = self.data.contact
         return np.asarray(c.dist[:n], dtype=np.float64), np.asarray(c.geom[:n], dtype=np.int64)
 
+    def ground_truth(self) -> tuple[list[Contact], dict[tuple[str, str], float]]:
+        """:meth:`collisions` and :meth:`pair_distances` from one read of the contacts."""
+        dist, geom = self._contact_arrays()
+        if len(dist) == 0:
+            return [], {}
+        contacts = self._collisions(dist, geom) if float(dist.min()) < 0.0 else []
+        return contacts, self._pair_distances(dist, geom)
+
     def collisions(self) -> list[Contact]:
         """Every overlapping cross-arm geom pair (the deepest contact of each pair)."""
-        dist, geom = self._contact_arrays()
+        return self._collisions(*self._contact_arrays())
+
+    def _collisions(self, dist: FloatArray, geom: IntArray) -> list[Contact]:
         deepest: dict[tuple[int, int], float] = {}
         for k in np.flatnonzero(dist < 0.0):
             g1, g2 = int(geom[k, 0]), int(geom[k, 1])
@@ -250,7 +200,9 @@ class CellScene:
 
     def pair_distances(self) -> dict[tuple[str, str], float]:
         """Smallest signed distance (m) per pair of arms within ``distmax`` (arms in cell order)."""
-        dist, geom = self._contact_arrays()
+        return self._pair_distances(*self._contact_arrays())
+
+    def _pair_distances(self, dist: FloatArray, geom: IntArray) -> dict[tuple[str, str], float]:
         out: dict[tuple[str, str], float] = {}
         if len(dist) == 0:
             return out
@@ -259,11 +211,14 @@ class CellScene:
             return out
         ia = self._geom_arm[geom[:, 0]]
         ib = self._geom_arm[geom[:, 1]]
-        lo = np.minimum(ia, ib)
-        hi = np.maximum(ia, ib)
-        for a, b in sorted(set(zip(lo.tolist(), hi.tolist(), strict=True))):
-            sel = (lo == a) & (hi == b)
-            out[(self.arm_names[a], self.arm_names[b])] = float(dist[sel].min())
+        key = np.minimum(ia, ib) * len(self.arm_names) + np.maximum(ia, ib)
+        order = np.argsort(key)
+        ks = key[order]
+        starts = np.flatnonzero(np.concatenate(([True], ks[1:] != ks[:-1])))
+        mins = np.minimum.reduceat(dist[order], starts)
+        na = len(self.arm_names)
+        for k, d in zip(ks[starts].tolist(), mins.tolist(), strict=True):
+            out[(self.arm_names[k // na], self.arm_names[k % na])] = float(d)
         return out
 
     def warnings(self) -> dict[str, int]:

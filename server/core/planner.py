@@ -143,6 +143,8 @@ class Planner:
         """Occupancy proofs for reported positions (one anchor per arm)."""
         self._truth_probe = OccupancyProbe(cell)
         """... and for the configurations :meth:`check_invariants` is given."""
+        self._checked: dict[int, tuple[bytes, int]] = {}
+        """Per arm, the (configuration, reservation version) last found inside."""
         method.attach(self)
 
     # ================================================================ public API
@@ -355,8 +357,14 @@ class Planner:
             if q is None:
                 continue
             arm = rec.index
+            # the same configuration against the same reservation: the same (good) answer
+            seen = (np.asarray(q, dtype=np.float64).tobytes(), self.table.version(arm))
+            if self._checked.get(arm) == seen:
+                continue
             occ = self._truth_probe.occupancy_unless(arm, q, partial(self.table.contains, arm))
-            if occ is not None and not self.table.contains(arm, occ):
+            if occ is None or self.table.contains(arm, occ):
+                self._checked[arm] = seen
+            else:
                 o = self.table.owner[occ]
                 bad = occ[o != rec.index]
                 problems.append(

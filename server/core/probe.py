@@ -29,8 +29,9 @@ from server.core.cell_model import CellModel
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
-PROBE_MARGIN = 0.005
-"""Growth (m) of the anchor occupancy: how far sphere centres may move before a new anchor."""
+PROBE_MARGIN = 0.008
+"""Growth (m) of the anchor occupancy: how far sphere centres may move before a new anchor
+(5, 8 and 12 mm measured on `verify random`: 8 mm was fastest)."""
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,11 @@ class ReservationTable:
     def __init__(self, count: int) -> None:
         self.owner = np.full(count, FREE, dtype=np.int16)
         self._held: dict[int, IntArray] = {}
+        self._version: dict[int, int] = {}
+
+    def version(self, arm: int) -> int:
+        """A number that changes whenever ``arm``'s reservation changes (for memoising)."""
+        return self._version.get(arm, 0)
 
     def of(self, arm: int) -> IntArray:
         """Sorted flat indices reserved by ``arm`` (read-only)."""
@@ -76,6 +81,8 @@ class ReservationTable:
         self.owner[elements] = arm
         held = intsets.union(self.of(arm), np.asarray(elements, dtype=np.int64))
         held.setflags(write=False)
+        if held.size != self.of(arm).size:
+            self._version[arm] = self.version(arm) + 1
         self._held[arm] = held
 
     def keep_only(self, arm: int, keep: IntArray) -> int:
@@ -96,8 +103,9 @@ class ReservationTable:
         kept = held[stay]
         kept.setflags(write=False)
         self._held[arm] = kept
+        self._version[arm] = self.version(arm) + 1
         return int(freed.size)
 
     def contains(self, arm: int, elements: IntArray) -> bool:
         """True when ``arm`` holds every one of ``elements``."""
-        return bool(np.all(self.owner[elements] == arm)) if elements.size else True
+        return bool((self.owner[elements] == arm).all()) if elements.size else True

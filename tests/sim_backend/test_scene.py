@@ -89,3 +89,22 @@ def test_overlap_is_reported_with_depth(paper_cell: CellConfig) -> None:
     assert all(c.penetration > 0.0 for c in contacts)
     assert scene.min_distance() == pytest.approx(-max(c.penetration for c in contacts))
     assert scene.pair_distances()[("arm1", "arm2")] < 0.0
+
+
+def test_ground_truth_is_collisions_and_pair_distances(paper_cell: CellConfig) -> None:
+    """The one-read query equals the two separate ones, touching or apart, 2 and 3 arms."""
+    from pathlib import Path
+
+    from robots.cell import load_cell
+
+    three = Path(__file__).resolve().parents[2] / "deploy" / "cells" / "three_arms.toml"
+    cells = [paper_cell, load_cell(three)]
+    rng = np.random.default_rng(11)
+    for cell in cells:
+        scene = CellScene(cell)
+        for _ in range(20):
+            for arm in scene.arm_names:
+                scene.set_q(arm, rng.normal(0.0, 0.8, 6))
+            contacts, distances = scene.ground_truth()
+            assert contacts == scene.collisions()
+            assert distances == scene.pair_distances()

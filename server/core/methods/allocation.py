@@ -233,6 +233,8 @@ class Allocation(Method):
     def resolve(self, now: float, out: list[Action]) -> bool:
         """Break a deadlock by one step-aside; True if a motion was released."""
         p = self.planner
+        if not any(r.state == "WAIT" for r in p.arms):
+            return False  # the wait-for graph has WAIT arms only: no deadlock without one
         if any(
             r.state == "BUSY"
             and isinstance(r.inflight, PtpMove)
