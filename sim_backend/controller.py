@@ -40,8 +40,21 @@ import numpy.typing as npt
 from protocol.commands import ControllerCommand, Dwell, Gripper
 from robots.cell import ArmConfig, TimingConfig
 from robots.description import load_robot
+from sim_backend.batch_ik import (
+    COARSE_STRIDE,
+    MAX_BATCH_JUMP,
+    BatchChain,
+    interpolate_between,
+    newton_batch,
+)
 from sim_backend.events import ControllerEvent, Done, Failed, Started
-from sim_backend.ik import ArmKinematics
+from sim_backend.ik import (
+    DAMPING,
+    MAX_STEP,
+    REFINE_ORIENTATION_TOLERANCE,
+    REFINE_POSITION_TOLERANCE,
+    ArmKinematics,
+)
 from sim_backend.trajectory import (
     JointLine,
     ToolLine,
@@ -111,6 +124,7 @@ class EmulatedController:
         self.dt = timing.sampling_period_s
         self.description = load_robot(arm.model)
         self.kin = kinematics if kinematics is not None else ArmKinematics(self.description)
+        self._batch_chain = BatchChain.from_model(self.kin.model, self.kin.site_id)
         self.X_WB: FloatArray = arm.X_WB
         self.X_BW: FloatArray = np.asarray(np.linalg.inv(self.X_WB), dtype=np.float64)
         if q_start is None:
@@ -316,7 +330,13 @@ class EmulatedController:
         t_rel = np.arange(k_first, k_first + n, dtype=np.float64) * self.dt - t_motion
         us = np.ones(n) if profile is None else profile.u_array(t_rel)
         P, R = line.poses(us)
+        batch = self._track_batch(P, R, q0)
+        if batch is not None:
+            samples = batch
+            n = 0  # nothing left to solve one by one
         q1 = q2 = q3 = q0  # q at the last three instants
+        if batch is not None and len(batch):
+            q1 = batch[-1]
         for j in range(n):
             # Seed: the previous instants' q extrapolated quadratically (a predictor that
             # mostly lands within the tolerance, so that instant needs no iteration).
@@ -337,6 +357,59 @@ class EmulatedController:
         if not r.converged:
             raise PlanError(self._line_failure(X_BT, 1.0, r.position_error))
         return _Execution(cmd, t_start, t_end, k_first, samples, q0, r.q, k_last)
+
+    def _track_batch(self, P: FloatArray, R: FloatArray, q0: FloatArray) -> FloatArray | None:
+        """IK of a whole sampled line (positions ``P`` (n, 3), rotations ``R`` (n, 3, 3), in B)
+        from ``q0``: every COARSE_STRIDE-th sample one after the other (as :meth:`_plan_line`
+        does every sample), the others by batched Newton steps from the interpolation of their
+        solved neighbours (:mod:`sim_backend.batch_ik`).  None, leaving the line to the
+        sample-by-sample solve, when the line is short or any step does not converge or jumps.
+        """
+        n = len(P)
+        chain = self._batch_chain
+        if chain is None or n < 2 * COARSE_STRIDE:
+            return None
+        coarse = list(range(COARSE_STRIDE - 1, n, COARSE_STRIDE))
+        if coarse[-1] != n - 1:
+            coarse.append(n - 1)
+        Q = np.empty((n + 1, len(q0)))  # row 0: the start, row i + 1: sample i
+        Q[0] = q0
+        q1 = q2 = q3 = q0
+        for i in coarse:
+            r = self.kin.solve_pR(
+                P[i],
+                R[i],
+                3.0 * (q1 - q2) + q3,
+                max_iterations=TRACK_ITERATIONS,
+                position_tolerance=PATH_POSITION_TOLERANCE,
+                orientation_tolerance=PATH_ORIENTATION_TOLERANCE,
+            )
+            if not r.converged:
+                return None
+            Q[i + 1] = r.q
+            q1, q2, q3 = r.q, q1, q2
+        solved = np.array([0, *(i + 1 for i in coarse)])
+        guess = interpolate_between(Q, solved)
+        rest = np.setdiff1d(np.arange(1, n + 1), solved)
+        got = newton_batch(
+            chain,
+            P[rest - 1],
+            R[rest - 1],
+            guess[rest],
+            self.kin.q_min,
+            self.kin.q_max,
+            damping=DAMPING,
+            max_step=MAX_STEP,
+            accept=(PATH_POSITION_TOLERANCE, PATH_ORIENTATION_TOLERANCE),
+            refine=(REFINE_POSITION_TOLERANCE, REFINE_ORIENTATION_TOLERANCE),
+            max_iterations=TRACK_ITERATIONS,
+        )
+        if got is None:
+            return None
+        Q[rest] = got
+        if float(np.abs(np.diff(Q, axis=0)).max()) > MAX_BATCH_JUMP:
+            return None
+        return Q[1:]
 
     def _line_failure(self, X_BT: FloatArray, u: float, error: float) -> str:
         try:
