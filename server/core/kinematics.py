@@ -21,6 +21,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from robots.description import TOOL_FRAME, LinkSphereModel, RobotDescription
+from server.core.analytic_ik import SphericalWristIk
 from server.core.chain import SerialChain
 
 FloatArray = npt.NDArray[np.float64]
@@ -72,6 +73,9 @@ IK_POSITION_TOL = 1e-5
 IK_ROTATION_TOL = 1e-4
 """... and orientation error below 0.1 mrad."""
 IK_MAX_ITER = 100
+BATCH_MIN = 2
+"""Up to this many configurations, :meth:`ArmKinematics.path_geometry` goes through Pinocchio
+one by one (cheaper than the fixed cost of the numpy batch)."""
 PREFETCH_LIMIT = 20000
 """Configurations :meth:`ArmKinematics.prefetch_sphere_centres` keeps (200 s of a 10 ms
 controller; ~13 MB for 28 spheres)."""
@@ -135,6 +139,11 @@ class ArmKinematics:
         """Batched FK of the arm placed in W, or None (then the batch methods loop)."""
         self._damping = IK_DAMPING * np.eye(6)
         self._prefetched: dict[bytes, FloatArray] = {}
+        self.closed_form: SphericalWristIk | None = SphericalWristIk.from_model(
+            self.model, self.tool_frame_id
+        )
+        """Closed-form IK when the arm has a spherical wrist (HP3J, UPJ), else None (UR)."""
+        self._R_BW = self.X_WB[:3, :3].T.copy()
 
     # ----------------------------------------------------------------- forward
     def within_limits(self, q: FloatArray, tol: float = 1e-9) -> bool:
@@ -188,7 +197,7 @@ class ArmKinematics:
         """Sphere centres (k, n, 3) and tool positions (k, 3) in W, m, and ``det J`` (k,) of
         the tool Jacobian (m and rad; 0 for an arm with other than 6 joints), at ``qs``."""
         qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.nq)
-        if self.chain is None or self.nq != 6:
+        if self.chain is None or self.nq != 6 or len(qs) <= BATCH_MIN:
             centres = np.stack([self.sphere_centres(q) for q in qs])
             tool = np.stack([self.fk(q)[:3, 3] for q in qs])
             return centres, tool, np.array([self.jacobian_det(q) for q in qs])
@@ -207,6 +216,44 @@ class ArmKinematics:
         return _det(J)
 
     # ----------------------------------------------------------------- inverse
+    def ik_nearest(
+        self, R_WT: FloatArray, p_WT: FloatArray, near: FloatArray
+    ) -> tuple[FloatArray, npt.NDArray[np.bool_]] | None:
+        """Closed-form IK of tool poses ``R_WT`` (k, 3, 3), ``p_WT`` (k, 3) in W (m): per pose
+        the solution nearest ``near[i]`` (joint-wise whole turns folded towards it).  Returns
+        ``(q, ok)`` (``ok``: exists and within the limits), or None without a closed form."""
+        cf = self.closed_form
+        if cf is None:
+            return None
+        near = np.asarray(near, dtype=np.float64)
+        R_B = self._R_BW @ R_WT
+        p_B = (p_WT - self.X_WB[:3, 3]) @ self._R_BW.T
+        cand, exists = cf.solutions(R_B, p_B, near)
+        d = cand - near[:, None, :]
+        d -= 2.0 * np.pi * np.round(d / (2.0 * np.pi))
+        dist = np.where(exists, np.einsum("kbj,kbj->kb", d, d), np.inf)
+        b = np.argmin(dist, axis=1)
+        idx = np.arange(len(near))
+        q = near + d[idx, b]
+        ok = exists[idx, b] & np.all(
+            (q >= self.q_lower - 1e-9) & (q <= self.q_upper + 1e-9), axis=1
+        )
+        return q, ok
+
+    def ik_follow(
+        self, R_WT: FloatArray, p_WT: FloatArray, q_start: FloatArray
+    ) -> tuple[FloatArray, npt.NDArray[np.bool_]] | None:
+        """Closed-form IK along tool poses ``R_WT`` (k, 3, 3), ``p_WT`` (k, 3) in W (m): each
+        solution the one nearest the solution before it (the first nearest ``q_start``), as
+        damped least squares seeded by the previous sample converges to.  Returns ``(q, ok)``
+        (``ok``: exists and within the limits), or None for an arm without a closed form."""
+        cf = self.closed_form
+        if cf is None:
+            return None
+        R_B = self._R_BW @ R_WT
+        p_B = (p_WT - self.X_WB[:3, 3]) @ self._R_BW.T
+        return cf.follow(R_B, p_B, np.asarray(q_start, dtype=np.float64))
+
     def ik(self, X_WT: FloatArray, q_seed: FloatArray, max_iter: int = IK_MAX_ITER) -> IkResult:
         """Configuration reaching tool pose ``X_WT`` (4x4, m), nearest the branch of ``q_seed``.
 

@@ -30,6 +30,7 @@ from server.core.kinematics import ArmKinematics
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
 
 PATH_STEP = 0.025
 """Tool step between samples (m): 25 mm, the paper's IK interval (§6)."""
@@ -147,13 +148,16 @@ class _Refiner:
         self.config_at = config_at
 
     def run(
-        self, q: FloatArray, s: FloatArray
+        self,
+        q: FloatArray,
+        s: FloatArray,
+        geometry: tuple[FloatArray, FloatArray, FloatArray] | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
         """``(q, s, centres, tool, det_J)`` of the refined samples ``q`` (k, nq) at path
-        parameters ``s`` (k,); :class:`PathError` if a joint jump remains after
-        MAX_SUBDIVISION rounds."""
+        parameters ``s`` (k,) (``geometry``: their centres, tool positions and ``det J`` when
+        known); :class:`PathError` if a joint jump remains after MAX_SUBDIVISION rounds."""
         kin = self.kin
-        centres, tool, det = kin.path_geometry(q)
+        centres, tool, det = kin.path_geometry(q) if geometry is None else geometry
         for _ in range(MAX_SUBDIVISION):
             chord = np.max(np.linalg.norm(centres[1:] - centres[:-1], axis=-1), axis=1)
             jump = np.max(np.abs(q[1:] - q[:-1]), axis=1)
@@ -161,13 +165,8 @@ class _Refiner:
             if split.size == 0:
                 return q, s, centres, tool, det
             sm = 0.5 * (s[split] + s[split + 1])
-            close = (jump[split] <= MAX_JOINT_STEP).tolist()
-            qm = np.stack(
-                [
-                    self.config_at.between(sv, q[j], q[j + 1], c)
-                    for sv, j, c in zip(sm.tolist(), split.tolist(), close, strict=True)
-                ]
-            )
+            close = jump[split] <= MAX_JOINT_STEP
+            qm = self.config_at.between_all(sm, q[split], q[split + 1], close, det[split])
             cm, tm, dm = kin.path_geometry(qm)
             at = split + 1
             q = np.insert(q, at, qm, axis=0)
@@ -196,6 +195,17 @@ class _ConfigAt:
         """Configuration at ``s`` between samples ``qa`` and ``qb`` (``close``: on one branch)."""
         return self(s, qa)
 
+    def between_all(
+        self, s: FloatArray, qa: FloatArray, qb: FloatArray, close: BoolArray, det_a: FloatArray
+    ) -> FloatArray:
+        """:meth:`between` of many midpoints (``det_a``: ``det J`` at each ``qa``)."""
+        return np.stack(
+            [
+                self.between(sv, a, b, c)
+                for sv, a, b, c in zip(s.tolist(), qa, qb, close.tolist(), strict=True)
+            ]
+        )
+
 
 class _LinearConfigAt(_ConfigAt):
     """IK along the straight tool line from ``X0`` to ``X1`` (slerped orientation)."""
@@ -212,6 +222,44 @@ class _LinearConfigAt(_ConfigAt):
         X[:3, :3] = self.R0 @ pin.exp3(s * self.w)
         X[:3, 3] = self.p0 + s * (self.p1 - self.p0)
         return X
+
+    def poses(self, s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Tool rotations (k, 3, 3) and positions (k, 3) in W at path parameters ``s`` (k,)."""
+        s = np.asarray(s, dtype=np.float64)
+        angle = float(np.linalg.norm(self.w))
+        if angle < 1e-12:
+            R = np.broadcast_to(self.R0, (len(s), 3, 3)).copy()
+        else:
+            axis = self.w / angle
+            K = np.array(
+                [[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]]
+            )
+            a = (s * angle)[:, None, None]
+            R = self.R0 @ (np.eye(3) + np.sin(a) * K + (1.0 - np.cos(a)) * (K @ K))
+        p = self.p0 + s[:, None] * (self.p1 - self.p0)
+        return R, p
+
+    def between_all(
+        self, s: FloatArray, qa: FloatArray, qb: FloatArray, close: BoolArray, det_a: FloatArray
+    ) -> FloatArray:
+        """Closed-form midpoints nearest the mean of their neighbours where that stays on the
+        branch of ``qa`` (joint step, sign of ``det J``); the rest by :meth:`between`."""
+        kin = self.kin
+        if kin.closed_form is None or len(s) < 2:
+            return super().between_all(s, qa, qb, close, det_a)
+        R, p = self.poses(s)
+        got = kin.ik_nearest(R, p, 0.5 * (qa + qb))
+        assert got is not None
+        qm, ok = got
+        ok &= close & (np.abs(qm - qa).max(axis=1) <= MAX_JOINT_STEP)
+        if np.any(ok):
+            _, _, dm = kin.path_geometry(qm[ok])
+            same = (np.abs(det_a[ok]) < SINGULAR_DET) | (np.abs(dm) < SINGULAR_DET)
+            same |= (det_a[ok] > 0) == (dm > 0)
+            ok[np.flatnonzero(ok)[~same]] = False
+        for i in np.flatnonzero(~ok).tolist():
+            qm[i] = self.between(float(s[i]), qa[i], qb[i], bool(close[i]))
+        return qm
 
     def __call__(self, s: float, seed: FloatArray) -> FloatArray:
         res = self.kin.ik(self.pose(s), seed)
@@ -307,7 +355,23 @@ def sweep_linear(
     angle = float(np.linalg.norm(cfg.w))
     n = max(1, math.ceil(length / step - 1e-9), math.ceil(angle / ROTATION_STEP - 1e-9))
     s_all = np.linspace(0.0, 1.0, n + 1)
-    q_list = [np.asarray(q_start, dtype=np.float64)]
+    q0 = np.asarray(q_start, dtype=np.float64)
+    closed = _follow_closed_form(kin, cfg, q0, s_all, qt)
+    if closed is not None:
+        q, geometry = closed
+        q, s_arr, centres, tool, det = _Refiner(kin, cfg).run(q, s_all, geometry)
+    else:
+        q_list = _follow_iterative(cfg, q0, s_all)
+        if qt is not None:
+            q_list[-1] = qt
+        q, s_arr, centres, tool, det = _Refiner(kin, cfg).run(np.stack(q_list), s_all)
+    _check_one_branch(kin, det, s_arr)
+    return sweep_samples(kin, grid, q, s_arr, "linear", length, centres, tool)
+
+
+def _follow_iterative(cfg: _LinearConfigAt, q0: FloatArray, s_all: FloatArray) -> list[FloatArray]:
+    """Samples at ``s_all`` by damped least squares, each seeded from the samples before it."""
+    q_list = [q0]
     last_det: float | None = None
     for i, sv in enumerate(s_all[1:].tolist()):
         prev = q_list[-1]
@@ -319,11 +383,40 @@ def sweep_linear(
         guess = 2.0 * prev - q_list[-2] if i == 1 else 3.0 * (prev - q_list[-2]) + q_list[-3]
         qi, last_det = cfg.predicted(sv, prev, guess, last_det)
         q_list.append(qi)
-    if qt is not None:
-        q_list[-1] = qt
-    q, s_arr, centres, tool, det = _Refiner(kin, cfg).run(np.stack(q_list), s_all)
-    _check_one_branch(kin, det, s_arr)
-    return sweep_samples(kin, grid, q, s_arr, "linear", length, centres, tool)
+    return q_list
+
+
+def _follow_closed_form(
+    kin: ArmKinematics,
+    cfg: _LinearConfigAt,
+    q0: FloatArray,
+    s_all: FloatArray,
+    q_target: FloatArray | None,
+) -> tuple[FloatArray, tuple[FloatArray, FloatArray, FloatArray]] | None:
+    """Samples at ``s_all`` by closed-form IK, each the solution nearest the one before, with
+    their geometry (:meth:`ArmKinematics.path_geometry`); None (use damped least squares)
+    for an arm without a closed form, or unless every sample exists inside the limits, no
+    joint steps more than MAX_JOINT_STEP and ``det J`` keeps its sign: then the nearest
+    solution is the only one on the branch of the sample before it, the one damped least
+    squares seeded by that sample converges to."""
+    if kin.closed_form is None:
+        return None
+    R, p = cfg.poses(s_all[1:])
+    got = kin.ik_follow(R, p, q0)
+    if got is None or not bool(got[1].all()):
+        return None
+    q = np.concatenate([q0[None, :], got[0]])
+    if q_target is not None:
+        q[-1] = q_target
+    if float(np.abs(np.diff(q, axis=0)).max()) > MAX_JOINT_STEP:
+        return None
+    geometry = kin.path_geometry(q)
+    det = geometry[2]
+    sign = np.where(np.abs(det) < SINGULAR_DET, 0, np.sign(det))
+    nz = sign[sign != 0]
+    if nz.size and np.any(nz != nz[0]):
+        return None
+    return q, geometry
 
 
 class _JointConfigAt(_ConfigAt):
