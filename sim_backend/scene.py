@@ -123,6 +123,12 @@ class CellScene:
             for g in range(m.ngeom):
                 if m.geom(g).name.startswith(prefix):
                     geom_arm[g] = i
+        self._qslice: dict[str, slice | None] = {}
+        for arm, qadr in self._qadr.items():
+            n = int(qadr.size)
+            first = int(qadr[0]) if n else 0
+            contiguous = n > 0 and bool(np.array_equal(qadr, np.arange(first, first + n)))
+            self._qslice[arm] = slice(first, first + n) if contiguous else None
         self._geom_arm = geom_arm
         self._geom_name = tuple(str(m.geom(g).name).split("/", 1)[-1] for g in range(m.ngeom))
         self._dirty = True
@@ -136,7 +142,11 @@ class CellScene:
         adr = self._qadr[arm]
         if np.shape(q) != adr.shape:
             raise ValueError(f"q for {arm!r} must have shape {adr.shape}, got {np.shape(q)}")
-        self.data.qpos[adr] = q
+        sl = self._qslice[arm]
+        if sl is not None:
+            self.data.qpos[sl] = q
+        else:
+            self.data.qpos[adr] = q
         self._dirty = True
 
     def q(self, arm: str) -> FloatArray:
@@ -158,11 +168,20 @@ class CellScene:
         return np.asarray(c.dist[:n], dtype=np.float64), np.asarray(c.geom[:n], dtype=np.int64)
 
     def ground_truth(self) -> tuple[list[Contact], dict[tuple[str, str], float]]:
-        """:meth:`collisions` and :meth:`pair_distances` from one read of the contacts."""
-        dist, geom = self._contact_arrays()
-        if len(dist) == 0:
+        """:meth:`collisions` and :meth:`pair_distances` from one read of the contacts (the
+        geom pairs are read only when needed: a contact, or more than two arms)."""
+        self._update()
+        n = int(self.data.ncon)
+        if n == 0:
             return [], {}
-        contacts = self._collisions(dist, geom) if float(dist.min()) < 0.0 else []
+        c = self.data.contact
+        dist = c.dist[:n]
+        d_min = float(dist.min())
+        if d_min >= 0.0 and len(self.arm_names) == 2:
+            return [], {(self.arm_names[0], self.arm_names[1]): d_min}
+        dist = np.array(dist, dtype=np.float64)
+        geom = np.array(c.geom[:n], dtype=np.int64)
+        contacts = self._collisions(dist, geom) if d_min < 0.0 else []
         return contacts, self._pair_distances(dist, geom)
 
     def collisions(self) -> list[Contact]:

@@ -204,6 +204,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     bench_table4.register_bench(sub)
     bench_scenarios.register_bench(sub)
     bench_apps.register_bench(sub)
-    from server.cli import bench_latency
+    from server.cli import bench_latency, bench_scale
 
     bench_latency.register_bench(sub)
+    bench_scale.register_bench(sub)

@@ -54,12 +54,31 @@ def stats(samples_us: list[float]) -> Stats:
 def planner_latencies(cell: CellModel, method: str, repeat: int = 200) -> dict[str, Stats]:
     """Admission, feedback and deadlock-check latencies of ``method`` on ``cell`` (µs)."""
     qa = start_configuration(cell, "arm1", A1)
-    qb = start_configuration(cell, "arm1", B1)
     q2 = start_configuration(cell, "arm2", P2)
     targets = [tool_pose_mm_deg(*B1), tool_pose_mm_deg(*A1)]
+    return planner_figures(cell, method, "arm1", qa, targets, {"arm2": q2}, repeat)
+
+
+def planner_figures(
+    cell: CellModel,
+    method: str,
+    mover: str,
+    q_start: np.ndarray,
+    targets: list[np.ndarray],
+    standing: dict[str, np.ndarray],
+    repeat: int,
+) -> dict[str, Stats]:
+    """Admission, feedback and deadlock-check latencies (µs) of ``method`` on ``cell``.
+
+    ``mover`` starts at ``q_start`` (rad) and is sent to the tool poses ``targets`` (4x4 in W,
+    m) in turn, ``repeat`` times; every other arm stands at its configuration in ``standing``.
+    Each move must be released at once (RuntimeError otherwise): admission is timed on a free
+    path.  Feedback is timed on every other sample of the released sweep.
+    """
     p = Planner(cell, make_method(method))
-    p.feedback("arm1", qa, 0.0, seq=0)
-    p.feedback("arm2", q2, 0.0, seq=0)
+    p.feedback(mover, q_start, 0.0, seq=0)
+    for name, q in standing.items():
+        p.feedback(name, q, 0.0, seq=0)
     adm: list[float] = []
     fb: list[float] = []
     dl: list[float] = []
@@ -67,23 +86,24 @@ def planner_latencies(cell: CellModel, method: str, repeat: int = 200) -> dict[s
     seq = 0
     for i in range(repeat):
         now += 1.0
-        cmd = PtpMove(f"m{i}", X_WT=targets[i % 2])
+        cmd = PtpMove(f"m{i}", X_WT=targets[i % len(targets)])
         t0 = time.perf_counter_ns()
-        acts = p.submit("arm1", cmd, now)
+        acts = p.submit(mover, cmd, now)
         adm.append((time.perf_counter_ns() - t0) / 1e3)
         rel = [a for a in acts if isinstance(a, Release)]
         if not rel:
             raise RuntimeError("benchmark move was not released")
-        sweep = p.arm("arm1").inflight_sweep
-        samples = sweep.q if sweep is not None else np.stack([qa, qb])
+        sweep = p.arm(mover).inflight_sweep
+        samples = sweep.q if sweep is not None else np.stack([q_start])
         for q in samples[1:-1:2]:
             seq += 1
             now += 0.05
             t0 = time.perf_counter_ns()
-            p.feedback("arm1", q, now, seq=seq)
+            p.feedback(mover, q, now, seq=seq)
             fb.append((time.perf_counter_ns() - t0) / 1e3)
-            p.feedback("arm2", q2, now, seq=seq)
-        p.motion_done("arm1", rel[0].command.id, now)
+            for name, qs in standing.items():
+                p.feedback(name, qs, now, seq=seq)
+        p.motion_done(mover, rel[0].command.id, now)
         t0 = time.perf_counter_ns()
         find = getattr(p.method, "find_deadlock", None)
         if find is not None:
@@ -91,7 +111,11 @@ def planner_latencies(cell: CellModel, method: str, repeat: int = 200) -> dict[s
         else:
             p.tick(now)
         dl.append((time.perf_counter_ns() - t0) / 1e3)
-    return {"admission_us": stats(adm), "feedback_us": stats(fb), "deadlock_us": stats(dl)}
+    return {
+        "admission_us": stats(adm),
+        "feedback_us": stats(fb or [0.0]),
+        "deadlock_us": stats(dl),
+    }
 
 
 # ------------------------------------------------------------------------------- relay
