@@ -1,8 +1,9 @@
 """``cospace bench latency [--json] [--repeat N] [--moves N]``: planner and relay latencies (µs).
 
-See :mod:`server.harness.latency`.  The JSON object has ``admission_us``, ``feedback_us`` and
-``deadlock_us`` (method 2), ``relay_us`` (8 clients, uvloop) and ``detail`` with every figure
-per method, loop and client count.
+See :mod:`server.harness.latency`.  The JSON object has ``admission_us`` (cold: sweep cache
+emptied before each move), ``admission_repeat_us`` (the same moves again, sweeps cached),
+``feedback_us`` and ``deadlock_us`` (method 2), ``relay_us`` (8 clients, uvloop) and ``detail``
+with every figure per method, loop and client count.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ def run(args: argparse.Namespace) -> int:
     detail: dict[str, Any] = {}
     for method in ("interlock", "allocation"):
         detail[method] = planner_latencies(cell, method, repeat=args.repeat)
+    warm = planner_latencies(cell, "allocation", repeat=args.repeat, cold=False)
+    detail["allocation"]["admission_repeat_us"] = warm["admission_us"]
     for loop_kind in ("asyncio", "uvloop"):
         for n in (2, 8):
 
@@ -32,9 +35,15 @@ def run(args: argparse.Namespace) -> int:
                 return await relay_latency(config, cell, clients=n, moves=args.moves)
 
             detail[f"relay_{loop_kind}_{n}_clients"] = run_relay(loop_kind, main)
+
+    async def cold_main() -> dict[str, float]:
+        return await relay_latency(config, cell, clients=8, moves=args.moves, cold=True)
+
+    detail["relay_cold_uvloop_8_clients"] = run_relay("uvloop", cold_main)
     out = {
         **detail["allocation"],
         "relay_us": detail["relay_uvloop_8_clients"],
+        "relay_cold_us": detail["relay_cold_uvloop_8_clients"],
         "detail": detail,
     }
     if args.json:

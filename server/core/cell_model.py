@@ -13,6 +13,7 @@ every element two or more arms can reach and there is no EWS rule (safe by const
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,8 @@ BoolArray = npt.NDArray[np.bool_]
 
 OCCUPANCY_CACHE = 64
 """Configurations per arm whose occupancy is kept (oldest dropped first)."""
+SWEEP_CACHE = 64
+"""Sweeps kept for the whole cell (least recently used dropped first; ~30 kB each)."""
 REACH_SAMPLES = 4000
 """Random configurations used to bound each arm's reach (fixed seed: deterministic)."""
 
@@ -122,6 +125,9 @@ class CellModel:
         self.cws_lo, self.cws_hi = (grid.lo, grid.hi)
         self.common_count = int(np.count_nonzero(self.common_mask))
         self._occ_cache: dict[tuple[int, bytes], IntArray] = {}
+        self._sweep_cache: OrderedDict[tuple[int, float, bytes, bytes, bytes], PathSweep] = (
+            OrderedDict()
+        )
 
     # ------------------------------------------------------------------ lookups
     def arm_index(self, name: str) -> int:
@@ -207,6 +213,10 @@ class CellModel:
             assert why is not None
             raise OutOfWorkspace(why)
 
+    def clear_sweep_cache(self) -> None:
+        """Forget every cached sweep (benchmarks of cold admission)."""
+        self._sweep_cache.clear()
+
     def sweep(
         self,
         arm: int,
@@ -217,7 +227,39 @@ class CellModel:
         """Sweep of arm ``arm`` from ``q_start`` to a target pose or configuration (path model).
 
         Raises :class:`PathError` (unreachable, branch flip) or :class:`OutOfWorkspace`.
+        Successful sweeps are cached per exact (arm, start, target) for a cyclic program's next
+        round (at most SWEEP_CACHE, least recently used first out): a sweep depends on nothing
+        else (and the arm's tracking margin), and its arrays are read-only.
         """
+        key = (
+            arm,
+            self.arms[arm].kin.tracking_margin,
+            np.asarray(q_start, dtype=np.float64).tobytes(),
+            b"" if X_target is None else np.asarray(X_target, dtype=np.float64).tobytes(),
+            b"" if q_target is None else np.asarray(q_target, dtype=np.float64).tobytes(),
+        )
+        hit = self._sweep_cache.get(key)
+        if hit is not None:
+            self._sweep_cache.move_to_end(key)
+            return hit
+        sw = self._sweep(arm, q_start, X_target, q_target)
+        for arr in (sw.q, sw.s, sw.tool_xyz, sw.elements, sw.first_segment, sw.last_segment):
+            arr.setflags(write=False)
+        sw.segment_chord.setflags(write=False)
+        if sw.centres is not None:
+            sw.centres.setflags(write=False)
+        self._sweep_cache[key] = sw
+        if len(self._sweep_cache) > SWEEP_CACHE:
+            self._sweep_cache.popitem(last=False)
+        return sw
+
+    def _sweep(
+        self,
+        arm: int,
+        q_start: FloatArray,
+        X_target: FloatArray | None,
+        q_target: FloatArray | None,
+    ) -> PathSweep:
         a = self.arms[arm]
         if a.path_model == "joint":
             if q_target is None:

@@ -36,7 +36,6 @@ import numpy as np
 import numpy.typing as npt
 
 from protocol.commands import Command, ControllerCommand, Dwell, Gripper, Origin, PtpMove, TaskEnd
-from server.core import intsets
 from server.core.arm_state import Trigger, transition
 from server.core.cell_model import CellModel, OutOfWorkspace
 from server.core.events import (
@@ -139,10 +138,8 @@ class Planner:
         self.draining = False
         self.stale_after = self.timing.stale_feedback_s
         """Feedback older than this (s of planner time) holds the arm's releases."""
-        self._fb_probe = OccupancyProbe(cell)
-        """Occupancy proofs for reported positions (one anchor per arm)."""
         self._truth_probe = OccupancyProbe(cell)
-        """... and for the configurations :meth:`check_invariants` is given."""
+        """Occupancy proofs for the configurations :meth:`check_invariants` is given."""
         self._checked: dict[int, tuple[bytes, int]] = {}
         """Per arm, the (configuration, reservation version) last found inside."""
         method.attach(self)
@@ -457,18 +454,10 @@ class Planner:
         assert sweep is not None
         seg, dist = _locate(sweep.q, q, rec.progress)
         arm = rec.index
-        table = self.table
-        rest = sweep.elements_from(max(rec.progress, seg))
-        occ: IntArray | None = None
-        inside = True
-        if self.method.reserves:
-
-            def proof(grown: IntArray) -> bool:  # within the rest of the sweep, and held
-                return bool(intsets.member(grown, rest).all()) and table.contains(arm, grown)
-
-            # None: the occupancy at q is proved inside the rest of the sweep (so also held)
-            occ = self._fb_probe.occupancy_unless(arm, q, proof)
-            inside = occ is None or table.contains(arm, occ)
+        # exact occupancy: at feedback rate the arm moves too far between reports for the
+        # anchored proofs of check_invariants to pay (measured: bench scale, feedback p50)
+        occ = self.cell.occupancy(arm, q) if self.method.reserves else None
+        inside = occ is None or self.table.contains(arm, occ)
         if dist > OFF_PATH_TOLERANCE or not inside:
             rec.disagree += 1
             if not inside or rec.disagree >= DISAGREE_LIMIT:
@@ -477,8 +466,8 @@ class Planner:
         rec.disagree = 0
         if seg > rec.progress:
             rec.progress = seg
-        if self.method.reserves:
-            table.keep_only(arm, rest if occ is None else np.concatenate((rest, occ)))
+        if occ is not None:
+            self.table.keep_only(arm, np.concatenate((sweep.elements_from(rec.progress), occ)))
         return out
 
     def _check_standing(self, rec: ArmRecord, q: FloatArray) -> list[Action]:

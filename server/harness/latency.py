@@ -1,12 +1,16 @@
 """Planner and relay latencies (``cospace bench latency``), measured, not asserted.
 
 - ``admission_us``: ``Planner.submit`` of a 300 mm straight move (path sampling, IK, occupancy,
-  reservation check and release) on the paper cell, the other arm standing outside;
+  reservation check and release) on the paper cell, the other arm standing outside, with the
+  sweep cache emptied first (cold); ``admission_repeat_us``: the same moves repeated, their
+  sweeps from the cache (a cyclic program's second round);
 - ``feedback_us``: ``Planner.feedback`` during that motion (progress along the path, release);
 - ``deadlock_us``: the deadlock check (wait-for graph) with one arm waiting on the other;
 - ``relay_us``: over real loopback sockets, from an application writing ``movePTPJointAbs`` to
   the (fake, instantly answering) controller reading it, under asyncio and uvloop, with 2 and 8
-  connected clients (2 applications streaming moves, the rest observers streaming queries).
+  connected clients (2 applications streaming moves, the rest observers streaming queries);
+  the moves alternate between two targets, so from the second round their sweeps come from the
+  cache, as in a cyclic program; ``relay_cold_us`` (uvloop, 8 clients) empties it first.
 
 Each figure is ``{"p50", "p99", "max"}`` in microseconds.
 """
@@ -51,12 +55,15 @@ def stats(samples_us: list[float]) -> Stats:
     }
 
 
-def planner_latencies(cell: CellModel, method: str, repeat: int = 200) -> dict[str, Stats]:
-    """Admission, feedback and deadlock-check latencies of ``method`` on ``cell`` (µs)."""
+def planner_latencies(
+    cell: CellModel, method: str, repeat: int = 200, cold: bool = True
+) -> dict[str, Stats]:
+    """Admission, feedback and deadlock-check latencies of ``method`` on ``cell`` (µs); see
+    :func:`planner_figures` for ``cold``."""
     qa = start_configuration(cell, "arm1", A1)
     q2 = start_configuration(cell, "arm2", P2)
     targets = [tool_pose_mm_deg(*B1), tool_pose_mm_deg(*A1)]
-    return planner_figures(cell, method, "arm1", qa, targets, {"arm2": q2}, repeat)
+    return planner_figures(cell, method, "arm1", qa, targets, {"arm2": q2}, repeat, cold)
 
 
 def planner_figures(
@@ -67,13 +74,16 @@ def planner_figures(
     targets: list[np.ndarray],
     standing: dict[str, np.ndarray],
     repeat: int,
+    cold: bool = True,
 ) -> dict[str, Stats]:
     """Admission, feedback and deadlock-check latencies (µs) of ``method`` on ``cell``.
 
     ``mover`` starts at ``q_start`` (rad) and is sent to the tool poses ``targets`` (4x4 in W,
     m) in turn, ``repeat`` times; every other arm stands at its configuration in ``standing``.
     Each move must be released at once (RuntimeError otherwise): admission is timed on a free
-    path.  Feedback is timed on every other sample of the released sweep.
+    path.  Feedback is timed on every other sample of the released sweep.  ``cold``: the cell's
+    sweep cache is emptied before every submit, so admission samples, solves and occupies the
+    path every time (else the repeated moves come from the cache after their first round).
     """
     p = Planner(cell, make_method(method))
     p.feedback(mover, q_start, 0.0, seq=0)
@@ -87,6 +97,8 @@ def planner_figures(
     for i in range(repeat):
         now += 1.0
         cmd = PtpMove(f"m{i}", X_WT=targets[i % len(targets)])
+        if cold:
+            cell.clear_sweep_cache()
         t0 = time.perf_counter_ns()
         acts = p.submit(mover, cmd, now)
         adm.append((time.perf_counter_ns() - t0) / 1e3)
@@ -170,8 +182,11 @@ async def _fake_controller(
     return servers, ports
 
 
-async def relay_latency(config: CellConfig, cell: CellModel, clients: int, moves: int) -> Stats:
-    """Application write -> controller read latency (µs) through the daemon on loopback."""
+async def relay_latency(
+    config: CellConfig, cell: CellModel, clients: int, moves: int, cold: bool = False
+) -> Stats:
+    """Application write -> controller read latency (µs) through the daemon on loopback
+    (``cold``: the sweep cache emptied before each move, so every admission computes)."""
     from clients.client import connect
     from server.daemon.service import PlannerDaemon
 
@@ -217,6 +232,8 @@ async def relay_latency(config: CellConfig, cell: CellModel, clients: int, moves
         lat: list[float] = []
         for i in range(moves):
             target = q1b if i % 2 == 0 else q["arm1"]
+            if cold:
+                cell.clear_sweep_cache()
             t0 = time.perf_counter()
             cid = await app.movePTPJointAbs(target)
             await app.wait_done(cid, timeout=10.0)
