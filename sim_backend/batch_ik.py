@@ -208,3 +208,9 @@ COARSE_STRIDE = 16
 MAX_BATCH_JUMP = 0.5
 """A joint step (rad) between neighbouring batch solutions larger than this is taken as a
 branch change: the batch result is dropped."""
+MIN_BATCH_DET = 5e-3
+"""Lines with a sample whose ``|det J|`` (m, rad; ~1e-2 in normal work) is below this are
+solved sample by sample: near a singularity the batch may track another joint path."""
+MAX_BATCH_BEND = 1e-3
+"""Largest second difference (rad) of the batch's joint samples; beyond it (a sharp bend the
+predictor-seeded solve would not take) the batch result is dropped."""

@@ -42,7 +42,9 @@ from robots.cell import ArmConfig, TimingConfig
 from robots.description import load_robot
 from sim_backend.batch_ik import (
     COARSE_STRIDE,
+    MAX_BATCH_BEND,
     MAX_BATCH_JUMP,
+    MIN_BATCH_DET,
     BatchChain,
     interpolate_between,
     newton_batch,
@@ -408,6 +410,15 @@ class EmulatedController:
             return None
         Q[rest] = got
         if float(np.abs(np.diff(Q, axis=0)).max()) > MAX_BATCH_JUMP:
+            return None
+        # Near a singularity many joint paths track the line within the tolerances and the
+        # batch need not pick the one the sample-by-sample solve would: leave those lines to it
+        # (seen on four_arms, verify seed 6: |det J| 1.4e-3, the batch's joints bending 60x
+        # more sharply than the sequential solve's).
+        _, _, J = chain.site(Q[1:])
+        if float(np.abs(np.linalg.det(J)).min()) < MIN_BATCH_DET:
+            return None
+        if n > 2 and float(np.abs(np.diff(Q, 2, axis=0)).max()) > MAX_BATCH_BEND:
             return None
         return Q[1:]
 
