@@ -192,6 +192,11 @@ class LockstepSim:
         """True when no controller is busy."""
         return not any(c.busy for c in self.controllers.values())
 
+    def planned_path(self, arm: str) -> FloatArray | None:
+        """Joint samples (rad) ``arm``'s controller will report for the command it executes now,
+        one per sampling instant (read-only), or None when it is idle."""
+        return self.controllers[arm].planned_path
+
     def tool_pose(self, arm: str) -> FloatArray:
         """``arm``'s tool pose ``X_WT`` (4x4, m, in W) at the last instant."""
         return self.controllers[arm].tool_pose()
@@ -253,7 +258,7 @@ class LockstepSim:
 
     def _ground_truth(self, t: float, out: list[tuple[float, int, SimEvent]]) -> None:
         stats = self.stats
-        contacts = self.scene.collisions()
+        contacts, distances = self.scene.ground_truth()
         touching: dict[tuple[str, str], tuple[float, str, str]] = {}
         for c in contacts:
             pair = (c.arm_a, c.arm_b)
@@ -268,7 +273,7 @@ class LockstepSim:
         self._in_contact = set(touching)
         if touching:
             stats.collision_steps += 1
-        for pair, d in self.scene.pair_distances().items():
+        for pair, d in distances.items():
             if d < stats.pair_min_clearance_m.get(pair, math.inf):
                 stats.pair_min_clearance_m[pair] = d
             if d < stats.min_clearance_m:

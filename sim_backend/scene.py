@@ -123,6 +123,12 @@ class CellScene:
             for g in range(m.ngeom):
                 if m.geom(g).name.startswith(prefix):
                     geom_arm[g] = i
+        self._qslice: dict[str, slice | None] = {}
+        for arm, qadr in self._qadr.items():
+            n = int(qadr.size)
+            first = int(qadr[0]) if n else 0
+            contiguous = n > 0 and bool(np.array_equal(qadr, np.arange(first, first + n)))
+            self._qslice[arm] = slice(first, first + n) if contiguous else None
         self._geom_arm = geom_arm
         self._geom_name = tuple(str(m.geom(g).name).split("/", 1)[-1] for g in range(m.ngeom))
         self._dirty = True
@@ -136,7 +142,11 @@ class CellScene:
         adr = self._qadr[arm]
         if np.shape(q) != adr.shape:
             raise ValueError(f"q for {arm!r} must have shape {adr.shape}, got {np.shape(q)}")
-        self.data.qpos[adr] = q
+        sl = self._qslice[arm]
+        if sl is not None:
+            self.data.qpos[sl] = q
+        else:
+            self.data.qpos[adr] = q
         self._dirty = True
 
     def q(self, arm: str) -> FloatArray:
@@ -157,9 +167,28 @@ class CellScene:
         c = self.data.contact
         return np.asarray(c.dist[:n], dtype=np.float64), np.asarray(c.geom[:n], dtype=np.int64)
 
+    def ground_truth(self) -> tuple[list[Contact], dict[tuple[str, str], float]]:
+        """:meth:`collisions` and :meth:`pair_distances` from one read of the contacts (the
+        geom pairs are read only when needed: a contact, or more than two arms)."""
+        self._update()
+        n = int(self.data.ncon)
+        if n == 0:
+            return [], {}
+        c = self.data.contact
+        dist = c.dist[:n]
+        d_min = float(dist.min())
+        if d_min >= 0.0 and len(self.arm_names) == 2:
+            return [], {(self.arm_names[0], self.arm_names[1]): d_min}
+        dist = np.array(dist, dtype=np.float64)
+        geom = np.array(c.geom[:n], dtype=np.int64)
+        contacts = self._collisions(dist, geom) if d_min < 0.0 else []
+        return contacts, self._pair_distances(dist, geom)
+
     def collisions(self) -> list[Contact]:
         """Every overlapping cross-arm geom pair (the deepest contact of each pair)."""
-        dist, geom = self._contact_arrays()
+        return self._collisions(*self._contact_arrays())
+
+    def _collisions(self, dist: FloatArray, geom: IntArray) -> list[Contact]:
         deepest: dict[tuple[int, int], float] = {}
         for k in np.flatnonzero(dist < 0.0):
             g1, g2 = int(geom[k, 0]), int(geom[k, 1])
@@ -190,7 +219,9 @@ class CellScene:
 
     def pair_distances(self) -> dict[tuple[str, str], float]:
         """Smallest signed distance (m) per pair of arms within ``distmax`` (arms in cell order)."""
-        dist, geom = self._contact_arrays()
+        return self._pair_distances(*self._contact_arrays())
+
+    def _pair_distances(self, dist: FloatArray, geom: IntArray) -> dict[tuple[str, str], float]:
         out: dict[tuple[str, str], float] = {}
         if len(dist) == 0:
             return out
@@ -199,11 +230,14 @@ class CellScene:
             return out
         ia = self._geom_arm[geom[:, 0]]
         ib = self._geom_arm[geom[:, 1]]
-        lo = np.minimum(ia, ib)
-        hi = np.maximum(ia, ib)
-        for a, b in sorted(set(zip(lo.tolist(), hi.tolist(), strict=True))):
-            sel = (lo == a) & (hi == b)
-            out[(self.arm_names[a], self.arm_names[b])] = float(dist[sel].min())
+        key = np.minimum(ia, ib) * len(self.arm_names) + np.maximum(ia, ib)
+        order = np.argsort(key)
+        ks = key[order]
+        starts = np.flatnonzero(np.concatenate(([True], ks[1:] != ks[:-1])))
+        mins = np.minimum.reduceat(dist[order], starts)
+        na = len(self.arm_names)
+        for k, d in zip(ks[starts].tolist(), mins.tolist(), strict=True):
+            out[(self.arm_names[k // na], self.arm_names[k % na])] = float(d)
         return out
 
     def warnings(self) -> dict[str, int]:

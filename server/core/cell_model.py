@@ -13,6 +13,7 @@ every element two or more arms can reach and there is no EWS rule (safe by const
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,8 @@ BoolArray = npt.NDArray[np.bool_]
 
 OCCUPANCY_CACHE = 64
 """Configurations per arm whose occupancy is kept (oldest dropped first)."""
+SWEEP_CACHE = 64
+"""Sweeps kept for the whole cell (least recently used dropped first; ~30 kB each)."""
 REACH_SAMPLES = 4000
 """Random configurations used to bound each arm's reach (fixed seed: deterministic)."""
 
@@ -66,9 +69,7 @@ class CellModel:
             kin.tracking_margin = config.workspace.tracking_margin_mm * MM
             qs = rng.uniform(kin.q_lower, kin.q_upper, size=(REACH_SAMPLES, kin.nq))
             base = a.X_WB[:3, 3]
-            reach = max(
-                float(np.max(np.linalg.norm(kin.sphere_centres(q) - base, axis=1))) for q in qs
-            )
+            reach = float(np.max(np.linalg.norm(kin.sphere_centres_batch(qs) - base, axis=2)))
             home = a.home_q if a.home_q is not None else np.zeros(kin.nq)
             if home.shape != (kin.nq,):
                 raise ValueError(f"arms.{i}.home_q_deg: expected {kin.nq} joint values")
@@ -76,6 +77,20 @@ class CellModel:
                 ArmInCell(i, a.name, kin, a.path_model, base[:2].copy(), reach * 1.02, home)
             )
         self.arms = tuple(arms)
+        self._ews_planes: list[tuple[FloatArray, FloatArray]] = []
+        """Per arm: unit normals (others, 2) of the bisectors towards the other bases (in x, y
+        of W) and their offsets (others,), m: ``normal · p - offset > 0`` is the other's side."""
+        for mine in self.arms:
+            normals = []
+            offsets = []
+            for other in self.arms:
+                if other.index == mine.index:
+                    continue
+                nv = other.base_xy - mine.base_xy
+                nv = nv / float(np.linalg.norm(nv))
+                normals.append(nv)
+                offsets.append(float(0.5 * (mine.base_xy + other.base_xy) @ nv))
+            self._ews_planes.append((np.array(normals).reshape(-1, 2), np.array(offsets)))
         size = config.workspace.voxel_mm * MM
         common = config.workspace.common
         self.derived = common == "derive"
@@ -110,6 +125,9 @@ class CellModel:
         self.cws_lo, self.cws_hi = (grid.lo, grid.hi)
         self.common_count = int(np.count_nonzero(self.common_mask))
         self._occ_cache: dict[tuple[int, bytes], IntArray] = {}
+        self._sweep_cache: OrderedDict[tuple[int, float, bytes, bytes, bytes], PathSweep] = (
+            OrderedDict()
+        )
 
     # ------------------------------------------------------------------ lookups
     def arm_index(self, name: str) -> int:
@@ -145,45 +163,59 @@ class CellModel:
         self._occ_cache[key] = occ
         return occ
 
+    def _ews_bad(self, arm: int, centres: FloatArray) -> BoolArray:
+        """Mask (others, n): sphere ``i`` (of ``centres`` (n, 3), W, m) reaches into the EWS of
+        the ``o``-th other arm (in cell order)."""
+        r = self.sphere_radius
+        inside = np.all(
+            (centres - r >= self.cws_lo - 1e-9) & (centres + r <= self.cws_hi + 1e-9), axis=1
+        )
+        normals, offsets = self._ews_planes[arm]
+        signed = centres[:, :2] @ normals.T - offsets  # (n, others); > 0: the other's side
+        return np.asarray(np.greater(signed.T, -r) & ~inside)
+
+    def cached_occupancy(self, arm: int, q: FloatArray) -> IntArray | None:
+        """:meth:`occupancy` of ``arm`` at ``q`` if it is cached, else None (nothing computed)."""
+        return self._occ_cache.get((arm, np.asarray(q, dtype=np.float64).tobytes()))
+
     def ews_violation(self, arm: int, centres: FloatArray) -> str | None:
         """Why spheres (n, 3) of ``arm`` reach into another arm's EWS, or None if they do not.
 
         A sphere may cross the bisector towards another base only while it lies wholly inside the
         common workspace box (conservative: partial overlap of the EWS counts as a violation).
         """
-        if self.derived:
+        if self.derived or len(self.arms) < 2:
             return None
-        r = self.sphere_radius
-        inside = np.all(
-            (centres - r >= self.cws_lo - 1e-9) & (centres + r <= self.cws_hi + 1e-9), axis=1
+        bad = self._ews_bad(arm, centres)
+        hit = np.flatnonzero(bad.any(axis=1))
+        if hit.size == 0:
+            return None
+        o = int(hit[0])
+        other = [a for a in self.arms if a.index != arm][o]
+        p = centres[int(np.flatnonzero(bad[o])[0])] / MM
+        return (
+            f"out of workspace: a link sphere at ({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm "
+            f"reaches into the external workspace of {other.name!r}"
         )
-        own = self.arms[arm].base_xy
-        for other in self.arms:
-            if other.index == arm:
-                continue
-            n = other.base_xy - own
-            dist = float(np.linalg.norm(n))
-            n = n / dist
-            mid = 0.5 * (own + other.base_xy)
-            signed = (centres[:, :2] - mid) @ n  # > 0: on the other arm's side
-            bad = (signed > -r) & ~inside
-            if np.any(bad):
-                p = centres[int(np.flatnonzero(bad)[0])] / MM
-                return (
-                    f"out of workspace: a link sphere at ({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm "
-                    f"reaches into the external workspace of {other.name!r}"
-                )
-        return None
 
     def check_sweep(self, arm: int, sweep: PathSweep) -> None:
         """Raise :class:`OutOfWorkspace` if any sample of ``sweep`` violates the EWS rule."""
-        if self.derived:
+        if self.derived or len(self.arms) < 2:
             return
-        kin = self.arms[arm].kin
-        for q in sweep.q:
-            why = self.ews_violation(arm, kin.sphere_centres(q))
-            if why is not None:
-                raise OutOfWorkspace(why)
+        centres = sweep.centres
+        if centres is None:
+            centres = self.arms[arm].kin.sphere_centres_batch(sweep.q)
+        k, n, _ = centres.shape
+        bad = self._ews_bad(arm, centres.reshape(-1, 3)).reshape(-1, k, n).any(axis=(0, 2))
+        first = np.flatnonzero(bad)
+        if first.size:
+            why = self.ews_violation(arm, centres[int(first[0])])
+            assert why is not None
+            raise OutOfWorkspace(why)
+
+    def clear_sweep_cache(self) -> None:
+        """Forget every cached sweep (benchmarks of cold admission)."""
+        self._sweep_cache.clear()
 
     def sweep(
         self,
@@ -195,7 +227,39 @@ class CellModel:
         """Sweep of arm ``arm`` from ``q_start`` to a target pose or configuration (path model).
 
         Raises :class:`PathError` (unreachable, branch flip) or :class:`OutOfWorkspace`.
+        Successful sweeps are cached per exact (arm, start, target) for a cyclic program's next
+        round (at most SWEEP_CACHE, least recently used first out): a sweep depends on nothing
+        else (and the arm's tracking margin), and its arrays are read-only.
         """
+        key = (
+            arm,
+            self.arms[arm].kin.tracking_margin,
+            np.asarray(q_start, dtype=np.float64).tobytes(),
+            b"" if X_target is None else np.asarray(X_target, dtype=np.float64).tobytes(),
+            b"" if q_target is None else np.asarray(q_target, dtype=np.float64).tobytes(),
+        )
+        hit = self._sweep_cache.get(key)
+        if hit is not None:
+            self._sweep_cache.move_to_end(key)
+            return hit
+        sw = self._sweep(arm, q_start, X_target, q_target)
+        for arr in (sw.q, sw.s, sw.tool_xyz, sw.elements, sw.first_segment, sw.last_segment):
+            arr.setflags(write=False)
+        sw.segment_chord.setflags(write=False)
+        if sw.centres is not None:
+            sw.centres.setflags(write=False)
+        self._sweep_cache[key] = sw
+        if len(self._sweep_cache) > SWEEP_CACHE:
+            self._sweep_cache.popitem(last=False)
+        return sw
+
+    def _sweep(
+        self,
+        arm: int,
+        q_start: FloatArray,
+        X_target: FloatArray | None,
+        q_target: FloatArray | None,
+    ) -> PathSweep:
         a = self.arms[arm]
         if a.path_model == "joint":
             if q_target is None:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -55,6 +56,7 @@ from server.core.events import (
     Waiting,
 )
 from server.core.paths import PathError, PathSweep
+from server.core.probe import OccupancyProbe
 from server.core.reservations import ReservationTable
 
 if TYPE_CHECKING:
@@ -136,6 +138,10 @@ class Planner:
         self.draining = False
         self.stale_after = self.timing.stale_feedback_s
         """Feedback older than this (s of planner time) holds the arm's releases."""
+        self._truth_probe = OccupancyProbe(cell)
+        """Occupancy proofs for the configurations :meth:`check_invariants` is given."""
+        self._checked: dict[int, tuple[bytes, int]] = {}
+        """Per arm, the (configuration, reservation version) last found inside."""
         method.attach(self)
 
     # ================================================================ public API
@@ -347,8 +353,15 @@ class Planner:
             q = q_actual.get(rec.name) if q_actual is not None else rec.q
             if q is None:
                 continue
-            occ = self.cell.occupancy(rec.index, q)
-            if not self.table.contains(rec.index, occ):
+            arm = rec.index
+            # the same configuration against the same reservation: the same (good) answer
+            seen = (np.asarray(q, dtype=np.float64).tobytes(), self.table.version(arm))
+            if self._checked.get(arm) == seen:
+                continue
+            occ = self._truth_probe.occupancy_unless(arm, q, partial(self.table.contains, arm))
+            if occ is None or self.table.contains(arm, occ):
+                self._checked[arm] = seen
+            else:
                 o = self.table.owner[occ]
                 bad = occ[o != rec.index]
                 problems.append(
@@ -440,8 +453,11 @@ class Planner:
         sweep = rec.inflight_sweep
         assert sweep is not None
         seg, dist = _locate(sweep.q, q, rec.progress)
-        occ = self.cell.occupancy(rec.index, q) if self.method.reserves else None
-        inside = occ is None or self.table.contains(rec.index, occ)
+        arm = rec.index
+        # exact occupancy: at feedback rate the arm moves too far between reports for the
+        # anchored proofs of check_invariants to pay (measured: bench scale, feedback p50)
+        occ = self.cell.occupancy(arm, q) if self.method.reserves else None
+        inside = occ is None or self.table.contains(arm, occ)
         if dist > OFF_PATH_TOLERANCE or not inside:
             rec.disagree += 1
             if not inside or rec.disagree >= DISAGREE_LIMIT:
@@ -450,9 +466,8 @@ class Planner:
         rec.disagree = 0
         if seg > rec.progress:
             rec.progress = seg
-        if self.method.reserves and occ is not None:
-            keep = np.union1d(sweep.elements_from(rec.progress), occ)
-            self.table.keep_only(rec.index, keep)
+        if occ is not None:
+            self.table.keep_only(arm, np.concatenate((sweep.elements_from(rec.progress), occ)))
         return out
 
     def _check_standing(self, rec: ArmRecord, q: FloatArray) -> list[Action]:

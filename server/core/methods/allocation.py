@@ -33,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from protocol.commands import PtpMove
+from server.core import intsets
 from server.core.events import Action, Notify, Waiting
 from server.core.methods.base import Decision, Method
 from server.core.paths import PathError, PathSweep
@@ -182,7 +183,7 @@ class Allocation(Method):
         p = self.planner
         need = [p.arms[w].head_sweep for w in waiters]
         sets = [sw.elements for sw in need if sw is not None]
-        return np.unique(np.concatenate(sets)) if sets else np.empty(0, dtype=np.int64)
+        return intsets.unique(np.concatenate(sets)) if sets else np.empty(0, dtype=np.int64)
 
     def _snapshot(self) -> tuple[object, ...]:
         """What a step-aside plan depends on: every arm's position, motion, head and holdings."""
@@ -222,7 +223,7 @@ class Allocation(Method):
         cell = p.cell
         kin = cell.arms[arm].kin
         need_all = self.waiters_need(waiters)
-        needed = np.intersect1d(p.table.of(arm), need_all, assume_unique=True)
+        needed = intsets.intersect(p.table.of(arm), need_all)
         if needed.size == 0:
             return None
         X0 = kin.fk(rec.q)
@@ -241,7 +242,7 @@ class Allocation(Method):
                 if cell.ews_violation(arm, kin.sphere_centres(res.q)) is not None:
                     break
                 rest = cell.occupancy(arm, res.q)
-                left = int(np.intersect1d(rest, need_all, assume_unique=True).size)
+                left = int(intsets.intersect(rest, need_all).size)
                 dur = move_duration(dist, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
                 candidates.append((left, dur, float(di), X, res.q))
                 if left == 0:
@@ -251,7 +252,7 @@ class Allocation(Method):
             # area): the arm's home pose, out of the shared area in a sane cell, is a candidate.
             home = cell.arms[arm].home_q
             rest = cell.occupancy(arm, home)
-            left = int(np.intersect1d(rest, need_all, assume_unique=True).size)
+            left = int(intsets.intersect(rest, need_all).size)
             dist = float(np.linalg.norm(kin.fk(home)[:3, 3] - X0[:3, 3]))
             if dist > 1e-3 and cell.ews_violation(arm, kin.sphere_centres(home)) is None:
                 dur = move_duration(dist, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
@@ -273,6 +274,8 @@ class Allocation(Method):
     def resolve(self, now: float, out: list[Action]) -> bool:
         """Break a deadlock by one step-aside; True if a motion was released."""
         p = self.planner
+        if not any(r.state == "WAIT" for r in p.arms):
+            return False  # the wait-for graph has WAIT arms only: no deadlock without one
         if any(
             r.state == "BUSY"
             and isinstance(r.inflight, PtpMove)
