@@ -7,9 +7,12 @@ four calls, each taking the current time ``now`` (s, any monotonic clock) and re
 actions to carry out (:mod:`server.core.events`):
 
 - ``submit(arm, command, now)``: a command from the arm's application;
-- ``feedback(arm, q, now)``: joint angles reported by the arm's controller;
-- ``motion_done(arm, cmd_id, now)`` / ``motion_failed(...)``: the controller finished a command;
-- ``tick(now)``: periodic: feedback watchdog, deadlock check, retry of waiting commands.
+- ``feedback(arm, q, now, seq)``: joint angles reported by the arm's controller, with the
+  report's sequence number (measurement order) when the controller numbers its reports;
+- ``motion_done(arm, cmd_id, now, seq)`` / ``motion_failed(...)``: the controller finished a
+  command; ``seq`` is the number of the last report measured before it finished, so that
+  reports measured earlier (late on a slow link) are not mistaken for the arm's position;
+- ``tick(now)``: periodic: feedback watchdogs, deadlock check, retry of waiting commands.
 
 Which command may be released when is the job of the *method* (:mod:`server.core.methods`):
 ``none`` (release at once), ``interlock`` (paper §4.1) or ``allocation`` (paper §4.2, §5).
@@ -19,7 +22,8 @@ Safety rules kept here for every method that reserves elements:
 - elements are freed only from a reported position (feedback) or a completed motion, never on
   a guess, a timeout or a dropped connection;
 - nothing is released while any arm's position is unknown, nor for an arm whose feedback is
-  stale, nor for anyone while an arm is outside its reservation (fail closed).
+  stale (none arrives, or it stays frozen while a released motion should be moving), nor for
+  anyone while an arm is outside its reservation (fail closed).
 
 No clocks, sockets or threads: the same calls give the same actions, every run.
 """
@@ -71,6 +75,10 @@ not where the planner thinks (checked together with the reservation itself)."""
 DISAGREE_LIMIT = 3
 """Consecutive feedback reports outside the reservation before the arm is declared in fault
 (one late or reordered report is not enough)."""
+FROZEN_EPS_RAD = 1e-7
+"""Largest joint change (rad, max-norm) between two reports that still counts as *no change*.
+A stuck link or encoder repeats the same numbers exactly; a moving arm changes by orders of
+magnitude more per feedback period (one count of a 20-bit encoder is 6e-6 rad)."""
 
 
 @dataclass
@@ -99,7 +107,20 @@ class ArmRecord:
     generated: int = 0
     last_q_target: FloatArray | None = None
     last_seq: int | None = None
+    done_seq: int | None = None
+    """Reports numbered up to this were measured before the last completion (or failure) and
+    are superseded by it: never used as the arm's position."""
     link_up: bool = True
+    q_report: FloatArray | None = None
+    """The last report used (rad), to tell a moving arm from frozen feedback."""
+    t_changed: float = 0.0
+    """Planner time (s) of the last used report that differed from the one before it."""
+    t_released: float = 0.0
+    """Planner time (s) the command in flight was released."""
+    moved: bool = False
+    """A used report has shown the arm moving since the command in flight was released."""
+    frozen: bool = False
+    """``stale`` because reports stopped changing while a motion should be moving."""
 
     @property
     def head(self) -> Command | None:
@@ -135,7 +156,11 @@ class Planner:
         self.timing = cell.config.timing
         self.draining = False
         self.stale_after = self.timing.stale_feedback_s
-        """Feedback older than this (s of planner time) holds the arm's releases."""
+        """Feedback older than this (s of planner time) holds the arm's releases; so does
+        feedback that has not changed for this long while a released motion should move."""
+        self.expect_still = self.timing.command_overhead_s + self.timing.feedback_delay_s
+        """How long (s) after a release the reports may still show the arm standing: the
+        controller's overhead before it moves plus the nominal feedback delay."""
         method.attach(self)
 
     # ================================================================ public API
@@ -160,8 +185,13 @@ class Planner:
     def feedback(self, arm: str, q: FloatArray, now: float, seq: int | None = None) -> list[Action]:
         """Joint angles ``q`` (rad) reported by ``arm``'s controller, received at ``now``.
 
-        ``seq``, when the controller numbers its reports, lets duplicated or reordered reports
-        be dropped (a report not newer than the last one used is ignored).
+        ``seq``, when the controller numbers its reports in measurement order, lets duplicated
+        or reordered reports be dropped (a report not newer than the last one used is
+        ignored), and reports measured before the last completion (``motion_done(..., seq)``)
+        be recognised as superseded: they prove the link is alive but are never used as the
+        arm's position (nothing is freed from them, and they raise no ``left_reservation``).
+        While the arm is held for frozen feedback, repeats of the frozen value are ignored
+        too; the first report that differs ends the freeze.
         """
         rec = self._by_name[arm]
         qa = np.asarray(q, dtype=np.float64)
@@ -169,13 +199,28 @@ class Planner:
         if qa.shape != (self.cell.arms[rec.index].kin.nq,) or not np.all(np.isfinite(qa)):
             return out  # malformed report: ignored, never used to free anything
         if seq is not None:
+            if rec.done_seq is not None and seq <= rec.done_seq:
+                # measured before the last completion: the link is alive, the position is old
+                rec.t_feedback = now
+                if rec.stale and not rec.frozen:
+                    out.extend(self._resume(rec, now))
+                return out
             if rec.last_seq is not None and seq <= rec.last_seq:
                 return out  # duplicate or out of order: already superseded
             rec.last_seq = seq
         rec.t_feedback = now
+        unchanged = rec.q_report is not None and _same_q(qa, rec.q_report)
+        if rec.frozen:
+            if unchanged:
+                return out  # the frozen value again: no information
+            rec.frozen = False
         if rec.stale:
-            rec.stale = False
-            out.append(Notify(arm, Fault("stale_feedback", "feedback resumed", active=False)))
+            out.extend(self._resume(rec, now, dispatch=False))
+        if not unchanged:
+            rec.t_changed = now
+            if rec.q_report is not None:
+                rec.moved = True
+        rec.q_report = qa.copy()
         if rec.q is None:
             out.extend(self._first_position(rec, qa))
         elif rec.state == "BUSY" and rec.inflight_sweep is not None:
@@ -185,12 +230,35 @@ class Planner:
         out.extend(self._dispatch(now))
         return out
 
-    def motion_done(self, arm: str, cmd_id: str, now: float) -> list[Action]:
-        """The controller of ``arm`` finished command ``cmd_id``."""
+    def _resume(self, rec: ArmRecord, now: float, *, dispatch: bool = True) -> list[Action]:
+        """Feedback is live again: clear the arm's ``stale`` hold (and release what may go)."""
+        rec.stale = False
+        out: list[Action] = [
+            Notify(rec.name, Fault("stale_feedback", "feedback resumed", active=False))
+        ]
+        if dispatch:
+            out.extend(self._dispatch(now))
+        return out
+
+    def _supersede(self, rec: ArmRecord, seq: int | None) -> None:
+        """Reports numbered up to ``seq`` were measured before a completion or failure."""
+        if seq is not None:
+            rec.done_seq = seq if rec.done_seq is None else max(rec.done_seq, seq)
+
+    def motion_done(
+        self, arm: str, cmd_id: str, now: float, seq: int | None = None
+    ) -> list[Action]:
+        """The controller of ``arm`` finished command ``cmd_id``.
+
+        ``seq``: the number of the last feedback report measured before the command finished
+        (None if unknown).  Reports numbered up to it show the arm before the end of the
+        motion; arriving after the completion (a slow link) they are ignored.
+        """
         rec = self._by_name[arm]
         out: list[Action] = []
         if rec.inflight is None or rec.inflight.id != cmd_id:
             return out  # duplicate or unknown completion: ignored
+        self._supersede(rec, seq)
         cmd = rec.inflight
         sweep = rec.inflight_sweep
         if sweep is not None:
@@ -216,16 +284,20 @@ class Planner:
         out.extend(self._dispatch(now))
         return out
 
-    def motion_failed(self, arm: str, cmd_id: str, reason: str, now: float) -> list[Action]:
+    def motion_failed(
+        self, arm: str, cmd_id: str, reason: str, now: float, seq: int | None = None
+    ) -> list[Action]:
         """The controller of ``arm`` could not complete ``cmd_id``.
 
         The arm's position is then uncertain, so its reservation is kept whole until fresh
-        feedback says where it stands; the application command it served fails.
+        feedback says where it stands; the application command it served fails.  ``seq`` as
+        in :meth:`motion_done`: reports measured before the failure do not count as fresh.
         """
         rec = self._by_name[arm]
         out: list[Action] = []
         if rec.inflight is None or rec.inflight.id != cmd_id:
             return out
+        self._supersede(rec, seq)
         for_cmd = rec.inflight_for
         rec.inflight = None
         rec.inflight_sweep = None
@@ -295,27 +367,49 @@ class Planner:
         return out
 
     def tick(self, now: float) -> list[Action]:
-        """Periodic work: the stale-feedback watchdog, deadlock handling, waiting commands."""
+        """Periodic work: the feedback watchdogs, deadlock handling, waiting commands.
+
+        Two watchdogs set an arm ``stale`` (its releases held, ``Fault(stale_feedback)``):
+        no report has arrived for ``stale_after`` s; or, while a released motion should be
+        moving, the reports have not changed for ``stale_after`` s (frozen feedback; counted
+        from the last change, or from the release plus :attr:`expect_still` if none was seen).
+        """
         out: list[Action] = []
         for rec in self.arms:
-            if (
-                rec.t_feedback is not None
-                and not rec.stale
-                and now - rec.t_feedback > self.stale_after
-            ):
-                rec.stale = True
-                self.stats.faults += 1
-                out.append(
-                    Notify(
-                        rec.name,
-                        Fault(
-                            "stale_feedback",
-                            f"no feedback for {now - rec.t_feedback:.3f} s: releases held",
-                        ),
-                    )
+            if rec.stale or rec.t_feedback is None:
+                continue
+            if now - rec.t_feedback > self.stale_after:
+                why = f"no feedback for {now - rec.t_feedback:.3f} s: releases held"
+            elif self._frozen(rec, now):
+                rec.frozen = True
+                since = rec.t_changed if rec.moved else rec.t_released
+                why = (
+                    f"feedback frozen: no change for {now - since:.3f} s while "
+                    f"{rec.inflight_for} should be moving: releases held"
                 )
+            else:
+                continue
+            rec.stale = True
+            self.stats.faults += 1
+            out.append(Notify(rec.name, Fault("stale_feedback", why)))
         out.extend(self._dispatch(now))
         return out
+
+    def _frozen(self, rec: ArmRecord, now: float) -> bool:
+        """True when ``rec``'s reports show no change although its motion should be moving."""
+        sweep = rec.inflight_sweep
+        if (
+            rec.state != "BUSY"
+            or not isinstance(rec.inflight, PtpMove)
+            or sweep is None
+            or rec.q_report is None
+        ):
+            return False
+        since = rec.t_changed if rec.moved else rec.t_released + self.expect_still
+        if now - since <= self.stale_after:
+            return False
+        # standing at the end of the path, waiting for the controller's done, is no freeze
+        return float(np.max(np.abs(rec.q_report - sweep.q[-1]))) > OFF_PATH_TOLERANCE
 
     # ------------------------------------------------------------- introspection
     def reservation(self, arm: str) -> IntArray:
@@ -587,6 +681,8 @@ class Planner:
         rec.inflight_sweep = sweep
         rec.progress = 0
         rec.disagree = 0
+        rec.t_released = now
+        rec.moved = False
         self.stats.releases += 1
         self._set_state(rec, "release", out, now)
         origin = cmd.origin if isinstance(cmd, PtpMove) else "app"
@@ -609,6 +705,11 @@ class Planner:
     def events_for(self, actions: list[Action], arm: str) -> list[PlannerEvent]:
         """The events among ``actions`` addressed to ``arm`` (convenience for callers and tests)."""
         return [a.event for a in actions if isinstance(a, Notify) and a.arm == arm]
+
+
+def _same_q(a: FloatArray, b: FloatArray) -> bool:
+    """True when two reports agree within :data:`FROZEN_EPS_RAD` (max-norm, rad)."""
+    return float(np.max(np.abs(a - b))) <= FROZEN_EPS_RAD
 
 
 def _locate(samples: FloatArray, q: FloatArray, start: int) -> tuple[int, float]:

@@ -151,6 +151,8 @@ def run_programs(
         now = k * dt
         for ev in sim.advance(now):
             if isinstance(ev, sim_events.Feedback):
+                # numbered by measurement instant k (seq k + 1; the start report is 0); a
+                # controller event at instant k comes before that instant's measurement
                 seq = round(ev.t_measured / dt) + 1
                 handle(planner.feedback(ev.arm, ev.q, now, seq=seq), now)
             elif isinstance(ev, sim_events.Started):
@@ -161,10 +163,13 @@ def run_programs(
                     cid, t0 = open_box.pop(ev.arm)
                     lab, origin = labels.get((ev.arm, cid), (cid, "app"))
                     chart.append(ChartBox(ev.arm, lab, origin, t0, ev.t))
-                handle(planner.motion_done(ev.arm, ev.cmd_id, now), now)
+                # reports measured before this instant (seq <= k) show the arm mid-motion
+                done_seq = round(ev.t / dt)
+                handle(planner.motion_done(ev.arm, ev.cmd_id, now, seq=done_seq), now)
             elif isinstance(ev, sim_events.Failed):
                 open_box.pop(ev.arm, None)
-                handle(planner.motion_failed(ev.arm, ev.cmd_id, ev.reason, now), now)
+                fail_seq = round(ev.t / dt)
+                handle(planner.motion_failed(ev.arm, ev.cmd_id, ev.reason, now, fail_seq), now)
         handle(planner.tick(now), now)
         feed_programs(now)
         if check_invariants and planner.method.reserves:
