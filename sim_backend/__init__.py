@@ -19,7 +19,7 @@ This package never imports ``server``: the simulator knows nothing of the planne
 Units: m, rad, s.  Frames: W (workspace), B (arm base, ``X_WB``), T (tool, ``X_WT``).
 """
 
-from sim_backend.controller import EmulatedController
+from sim_backend.controller import EmulatedController, PathDeviation
 from sim_backend.events import (
     CollisionEvent,
     ControllerEvent,
@@ -42,6 +42,7 @@ __all__ = [
     "Feedback",
     "FeedbackFaults",
     "LockstepSim",
+    "PathDeviation",
     "SimEvent",
     "SimStats",
     "Started",

@@ -19,6 +19,11 @@ Execution of one command (see :mod:`sim_backend.trajectory`):
 - :class:`~protocol.commands.Gripper` and :class:`~protocol.commands.Dwell`: stand still
   for the overhead plus ``duration``.
 
+A *faulty* controller that does not follow the path the planner models can be emulated with a
+:class:`PathDeviation`: Cartesian targets moved by joint interpolation although the arm's path
+model is a straight tool line, and/or every Cartesian target reached with a constant position
+error, for commands that start from a given time on (fault injection for verification).
+
 The whole path of a move is computed when the move starts, so a move the controller cannot
 execute (target out of reach or outside the joint limits, a straight line leaving the
 workspace or crossing a singularity or a joint limit) is refused with a
@@ -67,6 +72,27 @@ TARGET_ITERATIONS = 300
 _EPS = 1e-9
 
 
+@dataclass(frozen=True)
+class PathDeviation:
+    """How an emulated controller departs from the modelled path (an injected fault).
+
+    - ``joint_interpolation``: a move to a tool pose is executed as a straight line in joint
+      space to the IK solution of the target, even on a ``linear`` arm (a controller
+      configured for ``MOVJ`` where the cell says ``MOVL``);
+    - ``tool_offset_m``: every tool-pose target is reached displaced by this vector (m, in W)
+      (a calibration / pose error); joint targets are not affected;
+    - ``from_s``: only commands that start at or after this time (s) deviate.
+    """
+
+    joint_interpolation: bool = False
+    tool_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    from_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not all(math.isfinite(v) for v in (*self.tool_offset_m, self.from_s)):
+            raise ValueError("PathDeviation values must be finite")
+
+
 @dataclass(eq=False)
 class _Execution:
     """One command being executed: its timing and its precomputed samples."""
@@ -104,8 +130,11 @@ class EmulatedController:
         *,
         queue_limit: int = MOTION_QUEUE_LIMIT,
         kinematics: ArmKinematics | None = None,
+        deviation: PathDeviation | None = None,
     ) -> None:
         self.arm = arm
+        self.deviation = deviation
+        """An injected departure from the modelled path (None: follows the model)."""
         self.name = arm.name
         self.timing = timing
         self.dt = timing.sampling_period_s
@@ -240,8 +269,14 @@ class EmulatedController:
         X_WT = np.asarray(cmd.X_WT, dtype=np.float64)
         if X_WT.shape != (4, 4) or not np.all(np.isfinite(X_WT)):
             raise PlanError("X_WT must be a finite 4x4 pose")
+        dev = self.deviation
+        joint = self.arm.path_model == "joint"
+        if dev is not None and t_start >= dev.from_s - _EPS:
+            X_WT = X_WT.copy()
+            X_WT[:3, 3] += np.asarray(dev.tool_offset_m, dtype=np.float64)
+            joint = joint or dev.joint_interpolation
         X_BT = self.X_BW @ X_WT
-        if self.arm.path_model == "joint":
+        if joint:
             return self._plan_joint(cmd, t_start, t_motion, self._solve_target(X_BT))
         return self._plan_line(cmd, t_start, t_motion, X_BT)
 

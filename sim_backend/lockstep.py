@@ -32,7 +32,7 @@ import numpy.typing as npt
 
 from protocol.commands import ControllerCommand
 from robots.cell import CellConfig
-from sim_backend.controller import MOTION_QUEUE_LIMIT, EmulatedController
+from sim_backend.controller import MOTION_QUEUE_LIMIT, EmulatedController, PathDeviation
 from sim_backend.events import CollisionEvent, Feedback, SimEvent
 from sim_backend.scene import DEFAULT_DISTMAX, CellScene
 
@@ -104,8 +104,9 @@ class LockstepSim:
 
     ``q_start`` maps arm names to their initial configurations (rad); an arm left out starts
     at its cell ``home_q`` (all zero if none).  ``feedback_delay_s`` overrides
-    ``timing.feedback_delay_s``; ``faults`` adds link faults; ``distmax`` (m) is how far
-    clearance is measured exactly.
+    ``timing.feedback_delay_s``; ``faults`` adds link faults; ``deviations`` makes arms'
+    controllers depart from the modelled path (:class:`~sim_backend.controller.PathDeviation`);
+    ``distmax`` (m) is how far clearance is measured exactly.
     """
 
     def __init__(
@@ -117,11 +118,15 @@ class LockstepSim:
         faults: FeedbackFaults | None = None,
         distmax: float = DEFAULT_DISTMAX,
         queue_limit: int = MOTION_QUEUE_LIMIT,
+        deviations: dict[str, PathDeviation] | None = None,
     ) -> None:
         q_start = dict(q_start or {})
-        unknown = set(q_start) - {a.name for a in cell.arms}
+        deviations = dict(deviations or {})
+        unknown = (set(q_start) | set(deviations)) - {a.name for a in cell.arms}
         if unknown:
-            raise ValueError(f"q_start names unknown arms: {', '.join(sorted(unknown))}")
+            names = ", ".join(sorted(unknown))
+            raise ValueError(f"q_start or deviations names unknown arms: {names}")
+        self.deviations = deviations
         self.cell = cell
         timing = cell.timing
         self.dt = timing.sampling_period_s
@@ -141,7 +146,13 @@ class LockstepSim:
         self._rng = np.random.default_rng(self.faults.seed)
         self.arms: tuple[str, ...] = tuple(a.name for a in cell.arms)
         self.controllers: dict[str, EmulatedController] = {
-            a.name: EmulatedController(a, timing, q_start.get(a.name), queue_limit=queue_limit)
+            a.name: EmulatedController(
+                a,
+                timing,
+                q_start.get(a.name),
+                queue_limit=queue_limit,
+                deviation=deviations.get(a.name),
+            )
             for a in cell.arms
         }
         self.scene = CellScene(cell, distmax=distmax)
@@ -195,6 +206,14 @@ class LockstepSim:
     def tool_pose(self, arm: str) -> FloatArray:
         """``arm``'s tool pose ``X_WT`` (4x4, m, in W) at the last instant."""
         return self.controllers[arm].tool_pose()
+
+    def frozen_report(self, arm: str, t: float) -> FloatArray | None:
+        """The q (rad) ``arm``'s reports are frozen at, if a freeze of :class:`FeedbackFaults`
+        covering time ``t`` (s) has taken its first measurement; else None (a copy)."""
+        for i, (f_arm, t_from, t_to) in enumerate(self.faults.freeze):
+            if f_arm == arm and t_from - _EPS <= t <= t_to + _EPS and (arm, i) in self._frozen_q:
+                return np.array(self._frozen_q[(arm, i)])
+        return None
 
     # --- the loop ---------------------------------------------------------------------------
 

@@ -26,7 +26,12 @@ import numpy.typing as npt
 
 from protocol.commands import Gripper
 from robots.cell import ArmConfig, CellConfig, TimingConfig
-from sim_backend.controller import MOTION_QUEUE_LIMIT, EmulatedController, _Execution
+from sim_backend.controller import (
+    MOTION_QUEUE_LIMIT,
+    EmulatedController,
+    PathDeviation,
+    _Execution,
+)
 from sim_backend.events import ControllerEvent, Done, Failed
 from sim_backend.ik import ArmKinematics
 from sim_backend.lockstep import FeedbackFaults, LockstepSim
@@ -49,8 +54,16 @@ class InterruptibleController(EmulatedController):
         *,
         queue_limit: int = MOTION_QUEUE_LIMIT,
         kinematics: ArmKinematics | None = None,
+        deviation: PathDeviation | None = None,
     ) -> None:
-        super().__init__(arm, timing, q_start, queue_limit=queue_limit, kinematics=kinematics)
+        super().__init__(
+            arm,
+            timing,
+            q_start,
+            queue_limit=queue_limit,
+            kinematics=kinematics,
+            deviation=deviation,
+        )
         self._paused_at_k: int | None = None
         self._stopped: dict[str, bool] = {}
         """Ids of commands ended by ``stop`` -> the gripper state to restore when they end."""
@@ -197,6 +210,7 @@ class RealtimeSim(LockstepSim):
         faults: FeedbackFaults | None = None,
         distmax: float = DEFAULT_DISTMAX,
         queue_limit: int = MOTION_QUEUE_LIMIT,
+        deviations: dict[str, PathDeviation] | None = None,
     ) -> None:
         super().__init__(
             cell,
@@ -205,6 +219,7 @@ class RealtimeSim(LockstepSim):
             faults=faults,
             distmax=distmax,
             queue_limit=queue_limit,
+            deviations=deviations,
         )
         self.arm_controllers: dict[str, InterruptibleController] = {
             a.name: InterruptibleController(
@@ -213,6 +228,7 @@ class RealtimeSim(LockstepSim):
                 self.controllers[a.name].q,
                 queue_limit=queue_limit,
                 kinematics=self.controllers[a.name].kin,
+                deviation=self.deviations.get(a.name),
             )
             for a in cell.arms
         }

@@ -4,7 +4,10 @@ The random scenarios of :class:`server.harness.verify.ScenarioGenerator` are run
 simulator under each fault of the feedback link (:class:`sim_backend.lockstep.FeedbackFaults`
 plus the link delay): delays of 0 / 50 / 200 / 1000 ms with jitter, 10 % and 50 % of the reports
 dropped, one arm's reports frozen for 2 s, reordered reports (jitter larger than the feedback
-period) and 30 % duplicated reports.  Every planner action is observed, and per fault we count:
+period) and 30 % duplicated reports; and under two faults of a controller that does not follow
+the modelled path (:class:`sim_backend.controller.PathDeviation`): joint interpolation where a
+straight tool line is modelled, and a constant 30 mm error on every tool-pose target (towards
+the cell centre).  Every planner action is observed, and per fault we count:
 
 - commands accepted, done and failed (with reasons); *lost* = accepted but neither done nor
   failed at the end of the run (the promise: 0);
@@ -14,9 +17,17 @@ period) and 30 % duplicated reports.  Every planner action is observed, and per 
   active (held on purpose, e.g. behind a latched ``left_reservation``); lost: the same with no
   Fault active, i.e. silently dropped;
 - stalls: runs that did not finish within a generous bound (fail closed may be slow);
-- hold time: for the freeze fault, the time from the start of the freeze to the first Fault of
-  the frozen arm and to its ``stale_feedback`` Fault (max over runs); for every fault, the
-  longest period an arm was held as stale.
+- hold time, measured against the simulator's ground truth: for the freeze fault, from the
+  first instant the frozen arm really moves while its reports stand still (the *onset*: a
+  freeze of a standing arm is harmless and undetectable) to its first Fault and to its
+  ``stale_feedback`` Fault; for the off-path faults, from the first instant the arm's true
+  occupancy leaves its reservation to its ``left_reservation`` Fault (which holds every
+  arm's releases); worst and median over runs; for every fault, the longest period an arm was
+  held as stale.
+
+An off-path run ends early once the fault is raised and every controller is idle (the fault is
+latched: nothing more would be released).  The arm that freezes or strays is arm ``i mod n``
+in run ``i``.
 
 Run ``i`` of fault ``f`` uses scenario seed ``seed + i`` and link seed ``seed + i`` for every
 fault, so the rows differ only in the fault.
@@ -24,22 +35,31 @@ fault, so the rows differ only in the fault.
 
 from __future__ import annotations
 
+import statistics
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 from robots.cell import CellConfig
 from server.core.cell_model import CellModel
 from server.core.events import Accepted, Action, Done, Failed, Fault, Notify, Rejected
 from server.core.methods import make_method
+from server.core.planner import Planner
 from server.harness.lockstep_run import run_programs
 from server.harness.verify import ScenarioGenerator, _bound
-from sim_backend.lockstep import FeedbackFaults
+from sim_backend.controller import PathDeviation
+from sim_backend.lockstep import FeedbackFaults, LockstepSim
 
 FREEZE_S = 2.0
 """How long the freeze fault holds one arm's reported configuration (s)."""
 FREEZE_FROM_S = 2.5
 """When the freeze starts (s): after every arm has started (start times are drawn in [0, 2])."""
 DELAYS_MS = (0, 50, 200, 1000)
+POSE_ERROR_M = 0.03
+"""The constant pose error of the off-path fault (m), towards the cell centre."""
+MOVED_EPS_RAD = 1e-7
+"""A true joint change (rad) beyond which a frozen arm counts as moving (the freeze onset)."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +72,8 @@ class FaultSpec:
     drop_fraction: float = 0.0
     duplicate_fraction: float = 0.0
     freeze: bool = False
+    off_path: str = ""
+    """``"joint"`` (joint interpolation of tool-pose moves) or ``"offset"`` (pose error)."""
 
 
 def default_specs(config: CellConfig) -> list[FaultSpec]:
@@ -67,8 +89,27 @@ def default_specs(config: CellConfig) -> list[FaultSpec]:
         FaultSpec(f"freeze {FREEZE_S:g} s", freeze=True),
         FaultSpec("reorder", jitter_s=3.0 * period),
         FaultSpec("duplicate 30 %", jitter_s=period, duplicate_fraction=0.3),
+        FaultSpec("off-path: joint interpolation", off_path="joint"),
+        FaultSpec(f"off-path: {POSE_ERROR_M * 1000:g} mm pose error", off_path="offset"),
     ]
     return specs
+
+
+def deviation_for(spec: FaultSpec, cell: CellModel, arm: int) -> PathDeviation | None:
+    """The controller fault of ``spec`` for arm index ``arm`` (None for link faults)."""
+    if spec.off_path == "joint":
+        return PathDeviation(joint_interpolation=True)
+    if spec.off_path == "offset":
+        centre = np.mean([a.kin.X_WB[:3, 3] for a in cell.arms], axis=0)
+        d = centre - cell.arms[arm].kin.X_WB[:3, 3]
+        d[2] = 0.0
+        n = float(np.linalg.norm(d))
+        u = d / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
+        off = POSE_ERROR_M * u
+        return PathDeviation(tool_offset_m=(float(off[0]), float(off[1]), float(off[2])))
+    if spec.off_path:
+        raise ValueError(f"unknown off_path fault {spec.off_path!r}")
+    return None
 
 
 @dataclass
@@ -90,10 +131,16 @@ class FaultRow:
     stalls: int = 0
     stale_faults: int = 0
     hold_s: float | None = None
-    """Freeze: max over runs of the time from freeze start to the stale_feedback Fault."""
+    """Freeze: max over runs of the time from the freeze onset to the stale_feedback Fault."""
     first_hold_s: float | None = None
-    """Freeze: max over runs of the time from freeze start to the first Fault (any code) of
-    the frozen arm, i.e. to holding releases."""
+    """Freeze: max over runs of the time from the freeze onset to the first Fault (any code) of
+    the frozen arm; off-path: from the arm leaving its reservation to left_reservation."""
+    hold_samples: list[float] = field(default_factory=list)
+    """The per-run times behind :attr:`first_hold_s` (s; negative: the fault came first)."""
+    departures: int = 0
+    """Off-path: runs in which the arm's true occupancy left its reservation."""
+    undetected: int = 0
+    """Off-path: runs in which it left and no left_reservation Fault followed (should be 0)."""
     hold_codes: list[str] = field(default_factory=list)
     latched: list[str] = field(default_factory=list)
     """Faults still active at the end of a run (``arm:code``)."""
@@ -121,6 +168,10 @@ class FaultRow:
             "stale_faults": self.stale_faults,
             "hold_s": _r(self.hold_s),
             "first_hold_s": _r(self.first_hold_s),
+            "median_hold_s": _r(self.median_hold_s),
+            "hold_samples_s": [round(v, 3) for v in self.hold_samples],
+            "departures": self.departures,
+            "undetected": self.undetected,
             "hold_codes": sorted(set(self.hold_codes)),
             "latched": sorted(set(self.latched)),
             "longest_stale_s": round(self.longest_stale_s, 3),
@@ -128,6 +179,11 @@ class FaultRow:
             "failure_reasons": sorted(set(self.failure_reasons)),
             "first_problem": self.first_problem,
         }
+
+    @property
+    def median_hold_s(self) -> float | None:
+        """Median of :attr:`hold_samples` (None without samples)."""
+        return statistics.median(self.hold_samples) if self.hold_samples else None
 
 
 def _r(v: float | None) -> float | None:
@@ -186,6 +242,38 @@ class _Observer:
             self._close(arm, now)
 
 
+class _Truth:
+    """Ground-truth timing of one run's fault (``run_programs``' ``on_step``).
+
+    ``onset`` (freeze): the first instant the frozen arm really moves while its reports stand
+    still; ``left`` (off-path): the first instant its true occupancy is not inside its
+    reservation.  Ends an off-path run once the fault is raised and every controller is idle.
+    """
+
+    def __init__(self, spec: FaultSpec, arm: str, index: int, obs: _Observer) -> None:
+        self.spec = spec
+        self.arm = arm
+        self.index = index
+        self.obs = obs
+        self.onset: float | None = None
+        self.left: float | None = None
+
+    def __call__(self, now: float, sim: LockstepSim, planner: Planner) -> bool:
+        if self.spec.freeze and self.onset is None:
+            frozen = sim.frozen_report(self.arm, now)
+            if frozen is not None and float(np.max(np.abs(sim.q(self.arm) - frozen))) > (
+                MOVED_EPS_RAD
+            ):
+                self.onset = now
+        if not self.spec.off_path:
+            return False
+        if self.left is None:
+            occ = planner.cell.occupancy(self.index, sim.q(self.arm))
+            if not planner.table.contains(self.index, occ):
+                self.left = now
+        return (self.arm, "left_reservation") in self.obs.active and sim.idle()
+
+
 def fault_matrix(
     config: CellConfig,
     runs_per_fault: int,
@@ -206,8 +294,9 @@ def fault_matrix(
     for spec in specs or default_specs(config):
         row = FaultRow(spec.name)
         for i, (programs, q_start, starts) in enumerate(scenarios):
-            frozen_arm = arms[i % len(arms)]
-            freeze = ((frozen_arm, FREEZE_FROM_S, FREEZE_FROM_S + FREEZE_S),) if spec.freeze else ()
+            arm_i = i % len(arms)
+            faulty_arm = arms[arm_i]
+            freeze = ((faulty_arm, FREEZE_FROM_S, FREEZE_FROM_S + FREEZE_S),) if spec.freeze else ()
             faults = FeedbackFaults(
                 jitter_s=spec.jitter_s,
                 drop_fraction=spec.drop_fraction,
@@ -215,7 +304,9 @@ def fault_matrix(
                 freeze=freeze,
                 seed=seed + i,
             )
+            dev = deviation_for(spec, cell, arm_i)
             obs = _Observer()
+            truth = _Truth(spec, faulty_arm, arm_i, obs)
             t_max = _bound(config, programs)
             res = run_programs(
                 config,
@@ -228,6 +319,8 @@ def fault_matrix(
                 faults=faults,
                 feedback_delay_s=spec.delay_s,
                 on_action=obs,
+                deviations={faulty_arm: dev} if dev is not None else None,
+                on_step=truth if (spec.freeze or spec.off_path) else None,
             )
             obs.finish(t_max)
             unfinished = obs.accepted - obs.done - set(obs.failed) - obs.rejected
@@ -246,28 +339,41 @@ def fault_matrix(
             row.stale_faults += len(obs.stale_raised)
             row.longest_stale_s = max(row.longest_stale_s, obs.longest_stale)
             row.failure_reasons += list(obs.failed.values())
-            if spec.freeze:
-                held = [t for a, t in obs.stale_raised if a == frozen_arm and t >= FREEZE_FROM_S]
-                if held:
-                    row.hold_s = _max(row.hold_s, held[0] - FREEZE_FROM_S)
-                any_hold = [
-                    (t, c) for a, c, t in obs.first_fault if a == frozen_arm and t >= FREEZE_FROM_S
-                ]
+            if spec.freeze and truth.onset is not None:
+                onset = truth.onset
+                stale = [t for a, t in obs.stale_raised if a == faulty_arm and t >= onset]
+                if stale:
+                    row.hold_s = _max(row.hold_s, stale[0] - onset)
+                any_hold = [(t, c) for a, c, t in obs.first_fault if a == faulty_arm and t >= onset]
                 if any_hold:
-                    row.first_hold_s = _max(row.first_hold_s, any_hold[0][0] - FREEZE_FROM_S)
+                    row.first_hold_s = _max(row.first_hold_s, any_hold[0][0] - onset)
+                    row.hold_samples.append(any_hold[0][0] - onset)
                     row.hold_codes.append(any_hold[0][1])
                 else:
                     row.unheld_freezes += 1
+            if spec.off_path and truth.left is not None:
+                row.departures += 1
+                raised = [
+                    t for a, c, t in obs.first_fault if a == faulty_arm and c == "left_reservation"
+                ]
+                if raised:
+                    row.first_hold_s = _max(row.first_hold_s, raised[0] - truth.left)
+                    row.hold_samples.append(raised[0] - truth.left)
+                    row.hold_codes.append("left_reservation")
+                else:
+                    row.undetected += 1
             problems = []
             if res.collisions:
                 problems.append(f"collisions={res.collisions}")
-            if res.invariant_violations:
+            if res.invariant_violations and not spec.off_path:
                 problems.append(f"invariant_violations={res.invariant_violations}")
             if lost:
                 problems.append("lost=" + ",".join(sorted(c for _, c in lost)))
+            if spec.off_path and truth.left is not None and not raised:
+                problems.append("left its reservation undetected")
             if problems and not row.first_problem:
                 row.first_problem = f"seed {seed + i}: " + " ".join(problems)
-                if res.first_violation:
+                if res.first_violation and not spec.off_path:
                     row.first_problem += f" ({res.first_violation})"
         rows.append(row)
     return rows
@@ -286,24 +392,52 @@ def format_table(rows: list[FaultRow]) -> str:
     """The matrix as a Markdown table."""
     head = (
         "| fault | runs | accepted | done | failed | held | lost | collisions | invariant viol. "
-        "| stalls | fault→hold (s) | fault→stale (s) | longest stale (s) | latched faults |"
+        "| stalls | fault→hold worst / median (s) | fault→stale (s) | longest stale (s) "
+        "| latched faults |"
     )
     lines = [head, "|" + "---|" * 14]
     for r in rows:
+        hold = "n/a"
+        if r.first_hold_s is not None:
+            hold = f"{r.first_hold_s:.2f} / {_fmt_s(r.median_hold_s)}"
+        viol = f"{r.invariant_violations}"
+        if r.departures:
+            viol += f" ({r.departures} runs strayed)"
         lines.append(
             f"| {r.fault} | {r.runs} | {r.accepted} | {r.done} | {r.failed} | {r.held} "
-            f"| {r.lost} | {r.collisions} | {r.invariant_violations} | {r.stalls} "
-            f"| {_fmt_s(r.first_hold_s)} | {_fmt_s(r.hold_s)} | {r.longest_stale_s:.2f} "
+            f"| {r.lost} | {r.collisions} | {viol} | {r.stalls} "
+            f"| {hold} | {_fmt_s(r.hold_s)} | {r.longest_stale_s:.2f} "
             f"| {_latched(r)} |"
         )
     return "\n".join(lines)
 
 
+def is_off_path(row: FaultRow) -> bool:
+    """True for a row of a controller that leaves the modelled path."""
+    return row.fault.startswith("off-path")
+
+
 def all_kept(rows: list[FaultRow]) -> bool:
-    """True when every row kept the safety promises: no collision, no invariant violation, no
-    lost command.  (A freeze of an arm that does not move needs no hold: ``unheld_freezes`` is
-    reported, not judged.)"""
-    return all(r.collisions == 0 and r.invariant_violations == 0 and r.lost == 0 for r in rows)
+    """True when every row kept the safety promises: no collision, no lost command, and no
+    invariant violation on the link faults; on the off-path faults (where the controller
+    itself leaves the reservation, by construction) every departure was followed by a
+    ``left_reservation`` Fault.  (A freeze of an arm that does not move needs no hold:
+    ``unheld_freezes`` is reported, not judged.)"""
+    return all(
+        r.collisions == 0
+        and r.lost == 0
+        and (r.undetected == 0 if is_off_path(r) else r.invariant_violations == 0)
+        for r in rows
+    )
 
 
-__all__ = ["FaultRow", "FaultSpec", "all_kept", "default_specs", "fault_matrix", "format_table"]
+__all__ = [
+    "FaultRow",
+    "FaultSpec",
+    "all_kept",
+    "default_specs",
+    "deviation_for",
+    "fault_matrix",
+    "format_table",
+    "is_off_path",
+]

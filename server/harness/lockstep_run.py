@@ -26,6 +26,7 @@ from server.core.events import Action, Done, Failed, Notify, Rejected, Release, 
 from server.core.methods.base import Method
 from server.core.planner import Planner
 from sim_backend import events as sim_events
+from sim_backend.controller import PathDeviation
 from sim_backend.lockstep import FeedbackFaults, LockstepSim
 
 FloatArray = npt.NDArray[np.float64]
@@ -83,13 +84,20 @@ def run_programs(
     check_invariants: bool = True,
     feedback_delay_s: float | None = None,
     on_action: Callable[[Action, float], None] | None = None,
+    deviations: dict[str, PathDeviation] | None = None,
+    on_step: Callable[[float, LockstepSim, Planner], bool] | None = None,
 ) -> RunResult:
     """Run ``programs`` (per arm) from ``q_start`` with ``method``; returns the measurements.
 
     ``feedback_delay_s`` overrides the cell's feedback delay (s); ``on_action``, if given, sees
-    every planner action with the time (s) it was produced.
+    every planner action with the time (s) it was produced; ``deviations`` makes arms'
+    controllers leave the modelled path; ``on_step``, if given, is called after every sampling
+    step with the time (s), the simulator (ground truth) and the planner, and ends the run
+    early by returning True (the run then counts as not completed unless it was).
     """
-    sim = LockstepSim(config, q_start, feedback_delay_s=feedback_delay_s, faults=faults)
+    sim = LockstepSim(
+        config, q_start, feedback_delay_s=feedback_delay_s, faults=faults, deviations=deviations
+    )
     planner = Planner(cell, method)
     dt = config.timing.sampling_period_s
     start_times = start_times or {}
@@ -184,6 +192,8 @@ def run_programs(
             and sim.idle()
         ):
             finished = True
+            break
+        if on_step is not None and on_step(now, sim, planner):
             break
     stats = sim.stats
     return RunResult(

@@ -9,7 +9,7 @@ from protocol.commands import Dwell, Gripper, PtpMove
 from robots.cell import CellConfig
 from robots.description import load_robot
 from robots.frames import tool_pose_mm_deg
-from sim_backend.controller import EmulatedController
+from sim_backend.controller import EmulatedController, PathDeviation
 from sim_backend.events import ControllerEvent, Done, Failed, Started
 from sim_backend.ik import ArmKinematics
 from sim_backend.trajectory import ToolLine, TrapezoidProfile
@@ -185,3 +185,46 @@ def test_bad_step_order_is_a_usage_error(paper_cell: CellConfig) -> None:
     ctrl.step(3)
     with pytest.raises(ValueError, match="not after"):
         ctrl.step(3)
+
+
+# --- a controller that does not follow the modelled path (fault injection) ----------------
+
+
+def test_deviation_joint_interpolation_leaves_the_straight_line(
+    paper_cell: CellConfig, q_c11: dict[str, FloatArray]
+) -> None:
+    arm = paper_cell.arm("arm1")
+    X_a, X_b = table3_pose("arm1", "C11"), table3_pose("arm1", "C12")
+    d = (X_b[:3, 3] - X_a[:3, 3]) / np.linalg.norm(X_b[:3, 3] - X_a[:3, 3])
+
+    def worst_off_line(dev: PathDeviation | None) -> tuple[float, FloatArray]:
+        ctrl = EmulatedController(arm, paper_cell.timing, q_c11["arm1"], deviation=dev)
+        ctrl.receive(PtpMove("m", X_WT=X_b), 0.0)
+        _events, qs = run(ctrl)
+        worst = 0.0
+        for q in qs:
+            r = (arm.X_WB @ ctrl.kin.fk(q))[:3, 3] - X_a[:3, 3]
+            worst = max(worst, float(np.linalg.norm(r - (r @ d) * d)))
+        return worst, ctrl.tool_pose()
+
+    straight, end_ok = worst_off_line(None)
+    bent, end_bent = worst_off_line(PathDeviation(joint_interpolation=True))
+    assert straight < 5e-4 and bent > 0.01  # > 10 mm off the modelled line
+    assert np.allclose(end_bent[:3, 3], end_ok[:3, 3], atol=1e-4)  # same target
+
+
+def test_deviation_pose_error_misses_every_tool_target_and_starts_late(
+    paper_cell: CellConfig, q_c11: dict[str, FloatArray]
+) -> None:
+    arm = paper_cell.arm("arm1")
+    X_b, X_c = table3_pose("arm1", "C12"), table3_pose("arm1", "C11")
+    dev = PathDeviation(tool_offset_m=(0.02, 0.0, -0.01), from_s=3.0)
+    ctrl = EmulatedController(arm, paper_cell.timing, q_c11["arm1"], deviation=dev)
+    ctrl.receive(PtpMove("a", X_WT=X_b), 0.0)  # starts before from_s: follows the model
+    run(ctrl)
+    assert np.allclose(ctrl.tool_pose()[:3, 3], X_b[:3, 3], atol=1e-4)
+    ctrl.receive(PtpMove("b", X_WT=X_c), ctrl.t)  # starts after from_s: misses by the offset
+    run(ctrl)
+    assert np.allclose(ctrl.tool_pose()[:3, 3], X_c[:3, 3] + [0.02, 0.0, -0.01], atol=1e-4)
+    with pytest.raises(ValueError):
+        PathDeviation(tool_offset_m=(float("nan"), 0.0, 0.0))
