@@ -984,7 +984,8 @@ class ReportBase(Message):
 
 class ReportFeedback(ReportBase):
     """Measured joint position ``pos`` (rad) — ``getFeedbackPosJoint``'s reply, pushed every
-    sampling period with a sequence number ``seq`` increasing by one per report."""
+    sampling period with a sequence number ``seq`` in measurement order, increasing by one per
+    measurement (a report lost on the way leaves a gap; a late one keeps its number)."""
 
     op: Literal["reportFeedback"] = "reportFeedback"
     seq: Seq
@@ -992,10 +993,17 @@ class ReportFeedback(ReportBase):
 
 
 class ReportDone(ReportBase):
-    """The command sent as request ``cmd`` finished (motion reached its target, dwell over)."""
+    """The command sent as request ``cmd`` finished (motion reached its target, dwell over).
+
+    ``feedbackSeq`` (optional): the ``seq`` of the last ``reportFeedback`` measured before the
+    command finished.  Reports numbered up to it show the arm before the end of the command;
+    a planner that gets them after this report (a slow link) must not take them for the arm's
+    position.
+    """
 
     op: Literal["reportDone"] = "reportDone"
     cmd: RequestId
+    feedbackSeq: Seq | None = None
 
 
 class ReportFailed(ReportBase):
@@ -1006,6 +1014,8 @@ class ReportFailed(ReportBase):
     rc: ReturnId = ReturnId.NG
     code: str = "NG"
     reason: Text
+    feedbackSeq: Seq | None = None
+    """As :attr:`ReportDone.feedbackSeq`: the last report measured before the failure."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:

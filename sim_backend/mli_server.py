@@ -19,10 +19,12 @@ file) and speaks docs/protocol.md §7:
    ``Rel`` forms, ``goHome``, ``openGripper`` / ``closeGripper`` / ``moveGripper`` 0 or 100,
    ``dwell``); the reply ``OK`` means accepted into the arm's queue; ``reportDone`` or
    ``reportFailed`` (``cmd`` = the request's id) follows when it ends.
-3. ``reportFeedback`` (``seq`` increasing per arm, ``t`` = sim time of the measurement,
-   ``pos`` = q in rad) every ``timing.feedback_period_s`` of sim time, to the owner and the
-   observers; ``reportFault`` (``code: "collision"``) to every peer of every arm when the
-   ground truth sees two arms start (``active: true``) or stop (``active: false``) touching.
+3. ``reportFeedback`` (``seq`` = the measurement's index, ``t`` = sim time of the
+   measurement, ``pos`` = q in rad) every ``timing.feedback_period_s`` of sim time, to the
+   owner and the observers; ``reportDone`` / ``reportFailed`` carry ``feedbackSeq``, the
+   index of the last measurement before the command ended; ``reportFault``
+   (``code: "collision"``) to every peer of every arm when the ground truth sees two arms start
+   (``active: true``) or stop (``active: false``) touching.
 
 Times on the wire (``t``) are sim time in s since the server started.  Units: m, rad, s.
 
@@ -62,7 +64,7 @@ from protocol.framing import LineDecoder, decode_request, encode
 from protocol.limits import MAX_ITEMS, MAX_LINE, MAX_TEXT
 from robots.cell import CellConfig
 from robots.description import load_robot
-from sim_backend.controller import MOTION_QUEUE_LIMIT
+from sim_backend.controller import MOTION_QUEUE_LIMIT, PathDeviation
 from sim_backend.events import CollisionEvent, Done, Failed, Feedback, SimEvent, Started
 from sim_backend.ik import ArmKinematics
 from sim_backend.realtime import STOPPED_REASON, InterruptibleController, RealtimeSim
@@ -166,6 +168,7 @@ class _Endpoint:
     servo_on: bool = True
     alarms: list[m.Alarm] = field(default_factory=list)
     feedback_seq: int = 0
+    """Reports sent (each is numbered by its measurement index, not by this count)."""
     commands_done: int = 0
     commands_failed: int = 0
     pending: dict[str, tuple[_Session, m.RequestId]] = field(default_factory=dict)
@@ -203,6 +206,8 @@ class SimServer:
     - ``queue_limit``: commands a controller holds besides the executing one; one more is
       ``FULL_MOTION_QUEUE_ERR``.
     - ``feedback_delay_s``: overrides ``timing.feedback_delay_s`` (sim s).
+    - ``deviations``: per-arm controller faults that leave the modelled path
+      (:class:`~sim_backend.controller.PathDeviation`).
 
     ``await start()`` binds and starts the clock; ``await stop()`` closes everything and
     returns :meth:`summary`.  ``done`` is set when the server has stopped (or its simulation
@@ -219,6 +224,7 @@ class SimServer:
         host: str | None = None,
         queue_limit: int = MOTION_QUEUE_LIMIT,
         feedback_delay_s: float | None = None,
+        deviations: Mapping[str, PathDeviation] | None = None,
     ) -> None:
         if not (math.isfinite(speed) and speed > 0.0):
             raise ValueError(f"speed must be a positive number (got {speed})")
@@ -235,6 +241,7 @@ class SimServer:
             {k: np.asarray(v, dtype=np.float64) for k, v in (q_start or {}).items()},
             feedback_delay_s=feedback_delay_s,
             queue_limit=queue_limit,
+            deviations=dict(deviations or {}),
         )
         self.endpoints: dict[str, _Endpoint] = {}
         for a in cell.arms:
@@ -415,7 +422,9 @@ class SimServer:
             if isinstance(ev, Feedback):
                 ep = self.endpoints[ev.arm]
                 report = m.ReportFeedback(
-                    t=float(ev.t_measured), seq=ep.feedback_seq, pos=q_to_jointpos(ev.q)
+                    t=float(ev.t_measured),
+                    seq=self._measurement_index(ev.t_measured),
+                    pos=q_to_jointpos(ev.q),
                 )
                 ep.feedback_seq += 1
                 for s in ep.listeners():
@@ -439,6 +448,17 @@ class SimServer:
             elif isinstance(ev, Started):
                 log.debug("t = %.2f s: %s started %s", ev.t, ev.arm, ev.cmd_id)
 
+    def _measurement_index(self, t: float) -> int:
+        """Index (``seq``) of the feedback measurement taken at sim time ``t`` (s)."""
+        return round(t / self.cell.timing.feedback_period_s)
+
+    def _last_measured_before(self, t: float) -> int | None:
+        """``seq`` of the last measurement strictly before ``t`` (s): a controller event at a
+        measurement instant comes before that instant's measurement.  None before the first."""
+        period = self.cell.timing.feedback_period_s
+        j = math.ceil(t / period - 1e-6) - 1
+        return j if j >= 0 else None
+
     def _finished(self, arm: str, cmd_id: str, t: float, reason: str | None) -> None:
         """Command ``cmd_id`` of ``arm`` ended at ``t`` (s): done (``reason`` None) or failed."""
         ep = self.endpoints[arm]
@@ -448,9 +468,10 @@ class SimServer:
             return
         session, wire_id = origin
         report: m.ReportBase
+        before = self._last_measured_before(t)
         if reason is None:
             ep.commands_done += 1
-            report = m.ReportDone(t=float(t), cmd=wire_id)
+            report = m.ReportDone(t=float(t), cmd=wire_id, feedbackSeq=before)
             log.info("t = %.2f s: %s done %s", t, arm, wire_id)
         else:
             ep.commands_failed += 1
@@ -458,7 +479,12 @@ class SimServer:
             if reason.startswith("motion queue full"):
                 rc = ReturnId.FULL_MOTION_QUEUE_ERR
             report = m.ReportFailed(
-                t=float(t), cmd=wire_id, rc=rc, code=code_name(rc), reason=reason[:MAX_TEXT]
+                t=float(t),
+                cmd=wire_id,
+                rc=rc,
+                code=code_name(rc),
+                reason=reason[:MAX_TEXT],
+                feedbackSeq=before,
             )
             log.info("t = %.2f s: %s failed %s: %s", t, arm, wire_id, reason)
         targets = [s for s in ep.listeners() if s.role == "observer"]

@@ -9,7 +9,9 @@ exponential backoff.  Safety on the link:
   failed with an unknown outcome and the arm's position becomes unknown, which holds every
   release until the arm is seen standing again;
 - after a reconnect, feedback reaches the planner only once the controller says the arm is not
-  moving (``getState``), so the reservation is rebuilt from a standing position.
+  moving (``getState``), so the reservation is rebuilt from a standing position;
+- ``reportDone`` / ``reportFailed`` pass their ``feedbackSeq`` (renumbered like the reports),
+  so reports measured before a completion but delivered after it are not used as the position.
 """
 
 from __future__ import annotations
@@ -236,6 +238,13 @@ class ControllerLink:
             self._seq_offset = base + 1 - seq
         return seq + self._seq_offset
 
+    def _completion_seq(self, feedback_seq: int | None) -> int | None:
+        """The planner's number for a completion's ``feedbackSeq`` (None when the report has
+        none, or this connection has not numbered a report yet)."""
+        if feedback_seq is None or self._seq_offset is None:
+            return None
+        return feedback_seq + self._seq_offset
+
     def _fail_later(self, cmd_id: str, reason: str) -> None:
         loop = asyncio.get_running_loop()
         loop.call_soon(
@@ -283,11 +292,12 @@ class ControllerLink:
                 self.daemon.apply(planner.feedback(self.arm, q, now, seq=seq))
         elif isinstance(msg, m.ReportDone):
             self._released.discard(str(msg.cmd))
-            self.daemon.apply(planner.motion_done(self.arm, str(msg.cmd), now))
+            seq = self._completion_seq(msg.feedbackSeq)
+            self.daemon.apply(planner.motion_done(self.arm, str(msg.cmd), now, seq))
         elif isinstance(msg, m.ReportFailed):
             self._released.discard(str(msg.cmd))
-            self.daemon.apply(
-                planner.motion_failed(self.arm, str(msg.cmd), f"{msg.code}: {msg.reason}", now)
-            )
+            reason = f"{msg.code}: {msg.reason}"
+            seq = self._completion_seq(msg.feedbackSeq)
+            self.daemon.apply(planner.motion_failed(self.arm, str(msg.cmd), reason, now, seq))
         else:
             self.daemon.controller_report(self.arm, msg)

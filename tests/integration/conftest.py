@@ -273,8 +273,11 @@ class Rig:
         *,
         speed: float = SPEED,
         method: str | None = None,
+        sim_kw: dict[str, Any] | None = None,
     ) -> None:
         self.config = config
+        self.sim_kw = dict(sim_kw or {})
+        """Extra arguments of the :class:`SimServer` (e.g. ``feedback_delay_s``)."""
         self.cell = cell
         self.q_start = q_start
         self.speed = speed
@@ -308,6 +311,7 @@ class Rig:
                 speed=self.speed,
                 ports={arm: 0 for arm in ARMS},
                 q_start=self.q_start,
+                **self.sim_kw,
             )
             await self.sim.start()
             controllers = {arm: ("127.0.0.1", p) for arm, p in self.sim.ports.items()}

@@ -206,6 +206,34 @@ async def test_feedback_is_periodic_with_increasing_seq(sim: SimServer) -> None:
 
 
 @pytest.mark.asyncio
+async def test_done_names_the_last_report_measured_before_it(paper_cell: CellConfig) -> None:
+    """With a slow feedback link, reports measured before a done arrive after it; the done's
+    ``feedbackSeq`` says which ones (seq in measurement order)."""
+    q0 = {"arm1": solve_start_q(paper_cell, "arm1", table3_pose("arm1", "C11"))}
+    server = SimServer(paper_cell, speed=SPEED, ports={"arm1": 0, "arm2": 0}, q_start=q0,
+                       feedback_delay_s=0.5)  # fmt: skip
+    await server.start()
+    try:
+        peer = await owner(server)
+        rid = peer.send("movePTPCartesianAbs", carPoint=carpoint("arm1", "C12"))
+        assert (await peer.reply(rid))["code"] == "OK"
+        done = await peer.ended(rid, timeout=TIMEOUT_S + 10)
+        period = paper_cell.timing.feedback_period_s
+        late = await peer.wait_for(lambda m: m.get("op") == "reportFeedback")
+        assert late["t"] < done["t"], "a report measured before the done comes after it"
+        assert late["seq"] <= done["feedbackSeq"] and late["seq"] == round(late["t"] / period)
+        fresh = await peer.wait_for(
+            lambda m: m.get("op") == "reportFeedback" and m["seq"] > done["feedbackSeq"],
+            timeout=TIMEOUT_S,
+        )
+        assert fresh["t"] >= done["t"] - 1e-9
+        assert fresh["seq"] == done["feedbackSeq"] + 1
+    finally:
+        await close_peers()
+        await server.stop()
+
+
+@pytest.mark.asyncio
 async def test_servo_off_refuses_motion(sim: SimServer) -> None:
     peer = await owner(sim)
     assert (await peer.call("servoOFF"))["code"] == "OK"
