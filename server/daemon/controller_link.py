@@ -292,12 +292,12 @@ class ControllerLink:
                 self.daemon.apply(planner.feedback(self.arm, q, now, seq=seq))
         elif isinstance(msg, m.ReportDone):
             self._released.discard(str(msg.cmd))
-            seq = self._completion_seq(msg.feedbackSeq)
-            self.daemon.apply(planner.motion_done(self.arm, str(msg.cmd), now, seq))
+            done_seq = self._completion_seq(msg.feedbackSeq)
+            self.daemon.apply(planner.motion_done(self.arm, str(msg.cmd), now, done_seq))
         elif isinstance(msg, m.ReportFailed):
             self._released.discard(str(msg.cmd))
             reason = f"{msg.code}: {msg.reason}"
-            seq = self._completion_seq(msg.feedbackSeq)
-            self.daemon.apply(planner.motion_failed(self.arm, str(msg.cmd), reason, now, seq))
+            fail_seq = self._completion_seq(msg.feedbackSeq)
+            self.daemon.apply(planner.motion_failed(self.arm, str(msg.cmd), reason, now, fail_seq))
         else:
             self.daemon.controller_report(self.arm, msg)
