@@ -36,8 +36,15 @@ How it works:
   oldest events are dropped and counted (:attr:`EventStream.dropped`,
   :attr:`Client.dropped_events`).
 - **Connection loss** fails every pending request and waiter with :class:`ConnectionLost`
-  (a :class:`ConnectionError`), naming the cause (and the server's ``closing`` reason if one
-  came); event streams end.
+  (a :class:`ConnectionError`) whose ``code`` says why (``closed``, ``connection_lost`` or the
+  server's ``closing`` code), naming the cause; a :meth:`Client.wait_done` on a command that
+  was accepted but had not ended gets the subclass :class:`CommandOutcomeUnknown`: this
+  session cannot tell what became of it; event streams end.
+- **After a daemon restart** (a daemon with a command journal), an application's new session
+  learns the outcome of its arm's commands the old run left open: ``failed`` events with
+  ``recovered: true`` and code ``daemon_restarted``, collected in :attr:`Client.recovered`
+  before :func:`connect` returns (they never settle this session's own commands, whose ids
+  may be the same numbers).
 """
 
 from __future__ import annotations
@@ -71,6 +78,7 @@ __all__ = [
     "ClientError",
     "CommandError",
     "CommandFailed",
+    "CommandOutcomeUnknown",
     "CommandRefused",
     "Connecting",
     "ConnectionLost",
@@ -173,7 +181,34 @@ class CommandFailed(CommandError):
 
 
 class ConnectionLost(ConnectionError):
-    """The connection to the planner ended; every pending request and waiter gets this."""
+    """The connection to the planner ended; every pending request and waiter gets this.
+
+    ``code`` says why: ``closed`` (this client closed it), ``connection_lost`` (end of stream
+    or a socket error without a reason from the server, e.g. the daemon was killed), or the
+    ``code`` of the server's ``closing`` event (``shutting_down``, ``line_too_long``).
+    """
+
+    def __init__(self, message: str, code: str = "connection_lost") -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class CommandOutcomeUnknown(ConnectionLost):
+    """The connection ended while command ``cmd`` of ``arm`` (accepted) had not ended.
+
+    This session cannot know whether it completed.  ``code`` is ``outcome_unknown``;
+    ``cause`` the connection's :attr:`ConnectionLost.code`.  The planner still accounts for
+    it: a daemon that keeps running reports it (``done`` / ``failed``) to observers; one that
+    was killed and restarted with its journal reports it as ``failed`` with
+    ``daemon_restarted`` to the arm's application when it reconnects
+    (:attr:`Client.recovered` of the new session, by the same ``cmd`` id).
+    """
+
+    def __init__(self, message: str, *, cmd: m.RequestId, arm: str | None, cause: str) -> None:
+        super().__init__(message, "outcome_unknown")
+        self.cmd = cmd
+        self.arm = arm
+        self.cause = cause
 
 
 # ---------------------------------------------------------------------------------------------
@@ -319,9 +354,15 @@ class Client:
         self._max_line = MAX_LINE
         self._lost: ConnectionLost | None = None
         self._closing_reason: str | None = None
+        self._closing_code: str | None = None
         self._task_cmds: list[m.RequestId] | None = None
         self.bad_lines = 0
         """Lines from the server that did not decode (logged and skipped)."""
+        self.recovered: list[m.FailedEvent] = []
+        """``failed`` events (``recovered: true``, code ``daemon_restarted``) about this arm's
+        commands accepted by an earlier run of the daemon, which it did not see end; complete
+        when :func:`connect` returns (``session.recovered`` says how many)."""
+        self._recovered_changed = asyncio.Event()
         self.session: m.SessionInfo | None = None
         self.role: m.Role | None = None
         self.arm: str | None = None
@@ -374,6 +415,15 @@ class Client:
         self.arms = info.arms if info else ()
         if info is not None:
             self._max_line = info.maxLine
+        if info is not None and info.recovered:
+            try:  # they follow the reply at once
+                async with asyncio.timeout(connect_timeout):
+                    while len(self.recovered) < info.recovered and self._lost is None:
+                        self._recovered_changed.clear()
+                        await self._recovered_changed.wait()
+            except BaseException:
+                await self.close()
+                raise
         return self
 
     async def __aenter__(self) -> Client:
@@ -388,8 +438,9 @@ class Client:
         await self.close()
 
     async def close(self) -> None:
-        """Close the connection; pending requests and waiters fail with :class:`ConnectionLost`."""
-        self._on_lost("connection closed by the client")
+        """Close the connection; pending requests and waiters fail with :class:`ConnectionLost`
+        (``code`` ``closed``)."""
+        self._on_lost("connection closed by the client", "closed")
         self._reader_task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await self._reader_task
@@ -427,7 +478,7 @@ class Client:
         if cls is None:
             raise ValueError(f"unknown op {op!r}")
         if self._lost is not None:
-            raise ConnectionLost(str(self._lost))
+            raise ConnectionLost(str(self._lost), self._lost.code)
         rid = self._next_id()
         args = {k: v for k, v in arguments.items() if v is not None}
         request = cls(id=rid, **args)  # pydantic ValidationError is a ValueError
@@ -625,8 +676,15 @@ class Client:
 
     async def getState(self) -> int:
         """``getState`` bit flags: ``protocol.codes.STATE_SERVO_ON`` (0x01), ``STATE_MOVING``
-        (0x02), ``STATE_ALARMED`` (0x04), ``STATE_BUFFER_FULL`` (0x08)."""
+        (0x02), ``STATE_ALARMED`` (0x04), ``STATE_BUFFER_FULL`` (0x08), and from the planner
+        ``STATE_RECOVERING`` (0x10: it has not read back every arm's position yet)."""
         return _need(await self.call("getState"), "state", int)
+
+    async def getStatus(self) -> m.PlannerStatus:
+        """The planner daemon's state for operators (cospace extension): ``starting`` /
+        ``recovering`` / ``running`` / ``stopping`` with the reason, every arm's status, and
+        the commands of an earlier run reported as ``daemon_restarted``."""
+        return _need(await self.call("getStatus"), "status", m.PlannerStatus)
 
     async def getManipInfo(self) -> m.ManipInfo:
         """Manufacturer, type, axis count, command cycle (ms), gripper."""
@@ -710,7 +768,8 @@ class Client:
         this session's arm); at most ``timeout`` s.
 
         Returns the event; raises :class:`CommandFailed` on ``failed`` / ``rejected``,
-        :class:`ConnectionLost` if the connection ends first.  Outcomes of this session's own
+        :class:`CommandOutcomeUnknown` (a :class:`ConnectionLost`) if the connection ends
+        first.  Outcomes of this session's own
         commands are remembered, so waiting after the fact resolves at once; for other
         commands (e.g. an observer's) only events from now on count.
         """
@@ -719,7 +778,7 @@ class Client:
         if outcome is None:
             outcome = _Outcome()
             _bounded_put(self._commands, key, outcome)
-        ev = await self._await_outcome(outcome, timeout)
+        ev = await self._await_outcome(outcome, timeout, key)
         if isinstance(ev, m.FailedEvent | m.RejectedEvent):
             raise CommandFailed(ev)
         assert isinstance(ev, m.DoneEvent)
@@ -741,7 +800,7 @@ class Client:
                 if name == task and isinstance(seen.event, m.TaskDoneEvent):
                     return seen.event
             if self._lost is not None:
-                raise ConnectionLost(str(self._lost))
+                raise ConnectionLost(str(self._lost), self._lost.code)
             fut: asyncio.Future[m.EventBase] = asyncio.get_running_loop().create_future()
             self._any_arm_task_waiters.setdefault(task, []).append(fut)
             try:
@@ -763,11 +822,18 @@ class Client:
         assert isinstance(ev, m.TaskDoneEvent)
         return ev
 
-    async def _await_outcome(self, outcome: _Outcome, timeout: float | None) -> m.EventBase:
+    async def _await_outcome(
+        self,
+        outcome: _Outcome,
+        timeout: float | None,
+        command: tuple[str | None, m.RequestId] | None = None,
+    ) -> m.EventBase:
         if outcome.event is not None:
             return outcome.event
         if self._lost is not None:
-            raise ConnectionLost(str(self._lost))
+            if command is not None:
+                raise self._outcome_unknown(*command)
+            raise ConnectionLost(str(self._lost), self._lost.code)
         fut: asyncio.Future[m.EventBase] = asyncio.get_running_loop().create_future()
         outcome.waiters.append(fut)
         try:
@@ -854,7 +920,11 @@ class Client:
             fut.set_result(reply)
 
     def _on_event(self, ev: m.EventBase) -> None:
-        if isinstance(ev, m.DoneEvent | m.FailedEvent | m.RejectedEvent):
+        if isinstance(ev, m.FailedEvent) and ev.recovered:
+            # about an earlier run's command: never this session's, even under the same id
+            self.recovered.append(ev)
+            self._recovered_changed.set()
+        elif isinstance(ev, m.DoneEvent | m.FailedEvent | m.RejectedEvent):
             outcome = self._commands.get((ev.arm, ev.cmd))
             if outcome is not None and outcome.event is None:
                 outcome.settle(ev)
@@ -869,23 +939,39 @@ class Client:
                 if not fut.done():
                     fut.set_result(ev)
         elif isinstance(ev, m.ClosingEvent):
+            self._closing_code = ev.code
             self._closing_reason = f"{ev.code} ({int(ev.rc)}): {ev.reason}"
             log.info("server is closing the session: %s", self._closing_reason)
         self._backlog.append(ev)
         for stream in list(self._streams):
             stream._push(ev)
 
-    def _on_lost(self, reason: str) -> None:
+    def _outcome_unknown(self, arm: str | None, cmd: m.RequestId) -> CommandOutcomeUnknown:
+        lost = self._lost
+        cause = lost.code if lost is not None else "connection_lost"
+        return CommandOutcomeUnknown(
+            f"command {cmd!r} on {arm}: outcome unknown, the connection ended before it did: "
+            f"{lost}",
+            cmd=cmd,
+            arm=arm,
+            cause=cause,
+        )
+
+    def _on_lost(self, reason: str, code: str = "connection_lost") -> None:
         if self._lost is not None:
             return
+        if self._closing_code is not None:
+            code = self._closing_code
         if self._closing_reason is not None:
             reason = f"{reason} (server said: {self._closing_reason})"
-        self._lost = exc = ConnectionLost(reason)
+        self._lost = exc = ConnectionLost(reason, code)
+        self._recovered_changed.set()
         for _op, fut in list(self._pending.values()):
             if not fut.done():
-                fut.set_exception(ConnectionLost(f"{_op}: {reason}"))
-        for outcome in list(self._commands.values()):
-            outcome.fail(exc)
+                fut.set_exception(ConnectionLost(f"{_op}: {reason}", code))
+        for (arm, cmd), outcome in list(self._commands.items()):
+            if outcome.waiters:
+                outcome.fail(self._outcome_unknown(arm, cmd))
         for rec in list(self._tasks.values()):
             rec.fail(exc)
         for waiters in self._any_arm_task_waiters.values():

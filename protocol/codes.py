@@ -46,6 +46,11 @@ class ReturnId(IntEnum):
     """The daemon is shutting down and accepts no new commands."""
     UNSUPPORTED_VERSION = -109
     """The message's ``v`` is not a protocol version this peer speaks."""
+    DAEMON_RESTARTED = -110
+    """The command was accepted by an earlier run of the daemon that stopped before the
+    command ended (e.g. killed); the restarted daemon reports it failed (``failed`` event with
+    ``recovered: true``).  A command that was in flight may have completed at the controller:
+    its outcome is unknown."""
 
 
 MCI_CODES: frozenset[ReturnId] = frozenset(r for r in ReturnId if r.value > -100)
@@ -95,3 +100,6 @@ STATE_ALARMED = 0x04
 """``getState`` bit: an alarm is active."""
 STATE_BUFFER_FULL = 0x08
 """``getState`` bit: the motion queue is full."""
+STATE_RECOVERING = 0x10
+"""``getState`` bit (cospace extension): the planner daemon has not yet read back every arm's
+position since it started (after a restart: recovering); it releases nothing meanwhile."""

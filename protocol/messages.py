@@ -211,6 +211,57 @@ class SessionInfo(WireModel):
     """Every arm of the cell."""
     maxLine: Annotated[int, Field(strict=True, ge=1)]
     """The line-size limit in bytes (newline excluded)."""
+    recovered: Annotated[int, Field(strict=True, ge=0)] | None = None
+    """For an application: how many ``failed`` events with ``recovered: true`` follow this
+    reply at once (commands of this arm accepted by an earlier run of the daemon that ended
+    before they did).  Absent when there are none."""
+
+
+PlannerState = Literal["starting", "recovering", "running", "stopping"]
+"""The daemon's state: ``starting`` (reading back every arm's position after a clean start),
+``recovering`` (the same after an unclean stop, e.g. the daemon was killed), ``running``,
+``stopping`` (graceful shutdown).  Nothing is released while ``starting`` / ``recovering``."""
+
+
+class ArmStatus(WireModel):
+    """One arm as the planner sees it (``getStatus``)."""
+
+    arm: Name
+    positionKnown: Bool
+    """The arm's position has been read back from its controller (standing)."""
+    connected: Bool
+    """The controller link is up."""
+    state: ArmStateName
+    queued: Annotated[int, Field(strict=True, ge=0)]
+    """Commands queued, including the one in flight."""
+    faults: Annotated[tuple[Name, ...], Field(max_length=MAX_ITEMS)] = ()
+    """Active planner faults (``stale_feedback``, ``left_reservation``, ...)."""
+
+
+class RecoveredCommand(WireModel):
+    """A command accepted by an earlier run of the daemon that ended before the command did."""
+
+    arm: Name
+    cmd: RequestId
+    """The id of the request that sent it (the application's wire id)."""
+    op: Name
+    inFlight: Bool
+    """It had been released to the controller (its outcome there is unknown)."""
+    reported: Bool
+    """Its ``failed`` event has been sent to the arm's application (at its ``hello``)."""
+
+
+class PlannerStatus(WireModel):
+    """cospace extension, the result of ``getStatus``: the daemon's state for operators."""
+
+    state: PlannerState
+    reason: Text
+    since: Seconds
+    """Planner time (s) the state began."""
+    arms: Annotated[tuple[ArmStatus, ...], Field(max_length=MAX_ITEMS)]
+    recovered: Annotated[tuple[RecoveredCommand, ...], Field(max_length=MAX_ITEMS)] = ()
+    """Commands of earlier runs reported (or still to be reported) as ``daemon_restarted``
+    (the first :data:`~protocol.limits.MAX_ITEMS`; ``reason`` says if there are more)."""
 
 
 class ErrorInfo(WireModel):
@@ -275,6 +326,13 @@ class Dwell(RequestBase):
 
 
 # --- ManipulatorCommonInterface_Common
+
+
+class GetStatus(RequestBase):
+    """cospace extension: the planner daemon's state (``status``: :class:`PlannerStatus`),
+    for operators and observers; any session may ask, with or without an arm."""
+
+    op: Literal["getStatus"] = "getStatus"
 
 
 class ClearAlarms(RequestBase):
@@ -571,7 +629,7 @@ class GoHome(RequestBase):
     op: Literal["goHome"] = "goHome"
 
 
-EXTENSION_REQUESTS: tuple[type[RequestBase], ...] = (Hello, TaskBegin, TaskEnd, Dwell)
+EXTENSION_REQUESTS: tuple[type[RequestBase], ...] = (Hello, TaskBegin, TaskEnd, Dwell, GetStatus)
 COMMON_REQUESTS: tuple[type[RequestBase], ...] = (
     ClearAlarms,
     GetActiveAlarm,
@@ -626,6 +684,7 @@ Request = Annotated[
     | TaskBegin
     | TaskEnd
     | Dwell
+    | GetStatus
     | ClearAlarms
     | GetActiveAlarm
     | GetFeedbackPosJoint
@@ -777,6 +836,8 @@ class Reply(Message):
     # cospace extension
     session: SessionInfo | None = None
     """``hello``'s result."""
+    status: PlannerStatus | None = None
+    """``getStatus``'s result."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
@@ -879,6 +940,9 @@ class FailedEvent(EventBase):
     rc: ReturnId
     code: str
     reason: Text
+    recovered: Bool | None = None
+    """True: about a command accepted by an earlier run of the daemon (``daemon_restarted``),
+    not one of this session's; absent otherwise."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:

@@ -154,6 +154,10 @@ class NetworkConfig(_Model):
     audit_log: str | None = None
     """File the daemon appends its audit log to (JSON lines: sessions, commands, rejections,
     ownership changes, faults; see ``server/daemon/audit.py``); ``None``: no audit log."""
+    journal: str | None = None
+    """File of the command journal (JSON lines, fsync'd at every accepted command; see
+    ``server/daemon/journal.py``): after a crash the restarted daemon reports every command
+    that had not ended as failed (``daemon_restarted``); ``None``: no journal."""
 
 
 class CellConfig(_Model):

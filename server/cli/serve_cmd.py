@@ -12,8 +12,9 @@ from pathlib import Path
 from robots.cell import CellFileError, load_cell
 from server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
 from server.core.methods import METHOD_NAMES
+from server.daemon.journal import JournalError
 from server.daemon.logs import setup_logging
-from server.daemon.service import ConfigurationError, PlannerDaemon
+from server.daemon.service import ConfigurationError, PlannerDaemon, parse_endpoint
 
 
 def run_loop(main: object) -> None:
@@ -38,10 +39,22 @@ async def serve(daemon: PlannerDaemon) -> None:
     await daemon.shutdown()
 
 
+def _controllers(items: list[str]) -> dict[str, tuple[str, int]]:
+    """``--controller ARM=HOST:PORT`` options -> {arm: (host, port)} (ValueError if bad)."""
+    out: dict[str, tuple[str, int]] = {}
+    for item in items:
+        arm, sep, endpoint = item.partition("=")
+        if not sep or not arm or ":" not in endpoint:
+            raise ValueError(f"--controller takes ARM=HOST:PORT, got {item!r}")
+        out[arm] = parse_endpoint(endpoint)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry of ``cospace serve``."""
     setup_logging(args.log_format, args.log_level)
     try:
+        controllers = _controllers(args.controller)
         config = load_cell(args.cell)
         daemon = PlannerDaemon(
             config,
@@ -50,11 +63,17 @@ def run(args: argparse.Namespace) -> int:
             port=args.port,
             time_scale=args.time_scale,
             audit_log=args.audit_log,
+            journal=args.journal,
+            controllers=controllers or None,
         )
-    except (CellFileError, ConfigurationError) as err:
+    except (CellFileError, ConfigurationError, ValueError) as err:
         print(f"cospace serve: {err}", file=sys.stderr)
         return EXIT_BAD_CELL
-    run_loop(serve(daemon))
+    try:
+        run_loop(serve(daemon))
+    except JournalError as err:
+        print(f"cospace serve: {err}", file=sys.stderr)
+        return EXIT_BAD_CELL
     return EXIT_OK
 
 
@@ -76,6 +95,21 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         default=None,
         metavar="FILE",
         help="append the audit log (JSON lines) to FILE (default: the cell's network.audit_log)",
+    )
+    p.add_argument(
+        "--journal",
+        default=None,
+        metavar="FILE",
+        help="command journal (JSON lines, fsync'd per accepted command): after a crash the "
+        "restarted daemon fails what had not ended with daemon_restarted "
+        "(default: the cell's network.journal)",
+    )
+    p.add_argument(
+        "--controller",
+        action="append",
+        default=[],
+        metavar="ARM=HOST:PORT",
+        help="controller endpoint of one arm (repeatable; default: the cell's arms.controller)",
     )
     p.add_argument("--log-format", choices=("text", "json"), default="text")
     p.add_argument("--log-level", default="info")

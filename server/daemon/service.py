@@ -11,6 +11,11 @@ controller link, events to the arm's application and to observers.
 Shutdown in tiers (SIGTERM/SIGINT): stop accepting connections, stop releasing (queued commands
 fail with ``shutting_down``), let motions in flight finish (with a timeout), close sessions and
 links.
+
+Crash safety: with a command journal (:mod:`server.daemon.journal`) every accepted command is
+on disk before its ``OK``; a daemon restarted after being killed reports, through
+:mod:`server.daemon.recovery`, every command that had not ended as failed
+(``daemon_restarted``) and releases nothing until every arm's position is read back.
 """
 
 from __future__ import annotations
@@ -35,6 +40,8 @@ from server.core.methods import make_method
 from server.core.planner import Planner
 from server.daemon.audit import AuditLog
 from server.daemon.controller_link import ControllerLink
+from server.daemon.journal import CommandJournal
+from server.daemon.recovery import DaemonState
 
 if TYPE_CHECKING:
     from server.daemon.session import ClientSession
@@ -82,6 +89,8 @@ class PlannerDaemon:
         time_scale: planner seconds per wall second (match ``cospace sim --speed``).
         audit_log: file of the audit log (default: the cell file's ``network.audit_log``;
             see :mod:`server.daemon.audit`).
+        journal: file of the command journal (default: the cell file's ``network.journal``;
+            see :mod:`server.daemon.journal`).
     """
 
     def __init__(
@@ -95,6 +104,7 @@ class PlannerDaemon:
         time_scale: float = 1.0,
         cell: CellModel | None = None,
         audit_log: str | None = None,
+        journal: str | None = None,
     ) -> None:
         net = config.network
         self.config = config
@@ -107,6 +117,9 @@ class PlannerDaemon:
             )
         self.time_scale = time_scale
         self.audit_log = AuditLog(audit_log if audit_log is not None else net.audit_log)
+        self.journal = CommandJournal(journal if journal is not None else net.journal)
+        self.status = DaemonState(self)
+        """Starting / recovering / running / stopping, for operators (``getStatus``)."""
         self.cell = cell or CellModel(config)
         self.method_name = method or config.method
         self.planner = Planner(self.cell, make_method(self.method_name))
@@ -146,6 +159,7 @@ class PlannerDaemon:
 
         loop = asyncio.get_running_loop()
         self._t0 = loop.time()
+        self.status.begin()  # reads the journal before anything is accepted
         net = self.config.network
         ssl_ctx: ssl.SSLContext | None = None
         if net.tls_cert and net.tls_key:
@@ -188,11 +202,13 @@ class PlannerDaemon:
         while True:
             await asyncio.sleep(period)
             self.apply(self.planner.tick(self.now()))
+            self.status.check()
 
     async def shutdown(self, drain_timeout: float = DRAIN_TIMEOUT_S) -> None:
         """Graceful shutdown in tiers (see module docstring)."""
         # tier 1: stop accepting
         self.accepting = False
+        self.status.stopping()
         if self._server is not None:
             self._server.close()
         # tier 2: stop releasing; queued commands fail with a reason
@@ -216,6 +232,7 @@ class PlannerDaemon:
         if self._server is not None:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._server.wait_closed(), 2.0)
+        self.journal.clean_stop()
         self.audit_log.close()
         self.stopped.set()
         log.info("cospace stopped")
@@ -225,7 +242,11 @@ class PlannerDaemon:
         """Carry out the planner's actions in order."""
         for act in actions:
             if isinstance(act, Release):
+                if self.status.holding:
+                    self.status.check()  # the last position just came in: say so first
                 log.debug("release %s %s for %s", act.arm, act.command.id, act.for_cmd)
+                self.journal.released(act.arm, act.for_cmd)
+                self.audit("release", arm=act.arm, cmd=act.for_cmd, controller_cmd=act.command.id)
                 self.links[act.arm].send_command(act.command)
             elif isinstance(act, Notify):
                 self.publish(act.arm, act.event)
@@ -261,6 +282,7 @@ class PlannerDaemon:
         if kind in ("Done", "Failed", "Rejected"):
             cid = str(getattr(event, "cmd_id", ""))
             self.request_ids[arm].pop(cid, None)
+            self.journal.ended(arm, cid, kind.lower())  # after the event went to the socket
         elif kind == "TaskDone":
             # a taskEnd marker ends without a Done of its own: forget the ids of every command
             # no longer in the arm's queue (finished markers), so the map does not grow
@@ -268,6 +290,9 @@ class PlannerDaemon:
             ids = self.request_ids[arm]
             for cid in [c for c in ids if c not in queued]:
                 del ids[cid]
+            for e in self.journal.open_of(arm):
+                if e.op == "taskEnd" and e.cmd not in queued:
+                    self.journal.ended(arm, e.cmd, "done")
 
     def position(self, arm: str, q: np.ndarray, seq: int | None) -> None:
         """A feedback report arrived: pass every Nth to observers as a ``position`` event."""

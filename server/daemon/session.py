@@ -18,7 +18,13 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from protocol import messages as m
-from protocol.codes import STATE_BUFFER_FULL, STATE_MOVING, STATE_SERVO_ON, ReturnId
+from protocol.codes import (
+    STATE_BUFFER_FULL,
+    STATE_MOVING,
+    STATE_RECOVERING,
+    STATE_SERVO_ON,
+    ReturnId,
+)
 from protocol.commands import Command
 from protocol.convert import (
     COMMAND_OPS,
@@ -32,6 +38,7 @@ from protocol.errors import LineTooLong, ProtocolError
 from protocol.framing import LineDecoder, decode_request, encode
 from server.core.events import Accepted, Notify, Rejected
 from server.core.planner import MAX_QUEUE
+from server.daemon.journal import Entry, JournalError
 
 if TYPE_CHECKING:
     from server.daemon.service import PlannerDaemon
@@ -214,6 +221,9 @@ class ClientSession:
                 m.Reply.fail(req.id, ReturnId.NOT_OWNER, f"{self.role} sessions may not send {op}"),
             )
             return
+        if isinstance(req, m.GetStatus):
+            self.send(m.Reply.ok(req.id, status=self.daemon.status.status()))
+            return
         if op == "taskBegin":
             assert isinstance(req, m.TaskBegin)
             self.tasks[req.task] = "open"
@@ -295,15 +305,19 @@ class ClientSession:
                 return
         self.role = req.role
         self.arm = req.arm
+        app_arm = req.arm if req.role == "application" else None
+        recovered = d.status.to_report(app_arm)
         info = m.SessionInfo(
             server=SERVER_NAME,
             role=req.role,
             arm=req.arm,
             arms=tuple(names),
             maxLine=net.max_line_bytes,
+            recovered=recovered or None,
         )
         self.send(m.Reply.ok(req.id, session=info))
         d.audit("hello_ok", self, client=req.client)
+        d.status.greet(self, app_arm)
 
     def _command(self, req: m.RequestBase) -> None:
         d = self.daemon
@@ -357,6 +371,13 @@ class ClientSession:
                     field="id",
                 ),
             )
+            return
+        entry = Entry(d.journal.boot, arm, cmd.id, req.id, self.serial, op_of(req), time.time())
+        try:  # on disk (fsync'd) before the verdict: a crash after OK cannot lose it
+            d.journal.accepted(entry)
+        except JournalError as err:
+            log.error("command %s of %s refused: %s", cmd.id, arm, err)
+            self._verdict(req, m.Reply.fail(req.id, ReturnId.NG, f"cannot journal it: {err}"))
             return
         d.request_ids[arm][cmd.id] = req.id
         actions = d.planner.submit(arm, cmd, d.now())
@@ -452,6 +473,8 @@ class ClientSession:
                 state |= STATE_MOVING
             if len(rec.queue) >= MAX_QUEUE:
                 state |= STATE_BUFFER_FULL
+            if d.status.holding:
+                state |= STATE_RECOVERING
             self.send(m.Reply.ok(req.id, state=state))
             return
         if isinstance(req, m.GetManipInfo):
@@ -490,6 +513,11 @@ class ClientSession:
                 req.id, ReturnId.NOT_IMPLEMENTED, f"{getattr(req, 'op', '?')} is not supported"
             )
         )
+
+
+def op_of(req: m.RequestBase) -> str:
+    """The ``op`` of a request (as journalled)."""
+    return str(getattr(req, "op", "?"))
 
 
 def _target_field(req: m.RequestBase, cmd: Command, kin: Any) -> str | None:

@@ -83,6 +83,11 @@ class FakeServer:
         """Ops accepted but never run (no events): their commands stay pending."""
         self.refuse: Callable[[m.RequestBase], m.Reply | None] | None = None
         """Extra refusal rule: a reply to send instead of OK."""
+        self.recovered: list[m.FailedEvent] = []
+        """Announced in an application's ``session.recovered`` and sent after its reply (as
+        the daemon does after a restart)."""
+        self.late_recovered: list[m.FailedEvent] = []
+        """Sent unannounced just before the reply to the next command (a race test)."""
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -198,6 +203,9 @@ class FakeServer:
             return False
         if isinstance(req, m.Hello):
             s.send(self._hello(s, req))
+            if s.role == "application":
+                for ev in self.recovered:
+                    s.send(ev)
             for raw in self.after_hello:
                 s.writer.write(raw)
             return True
@@ -232,12 +240,21 @@ class FakeServer:
                 return m.Reply.fail(req.id, ReturnId.NOT_OWNER, "arm owned", field="arm")
             self.owners[req.arm] = s
         s.role, s.arm = req.role, req.arm
+        n = len(self.recovered) if req.role == "application" else 0
         info = m.SessionInfo(
-            server="fake/0", role=req.role, arm=req.arm, arms=self.arms, maxLine=65536
+            server="fake/0",
+            role=req.role,
+            arm=req.arm,
+            arms=self.arms,
+            maxLine=65536,
+            recovered=n or None,
         )
         return m.Reply.ok(req.id, session=info)
 
     def _command(self, s: Session, req: m.RequestBase, op: str) -> bool:
+        for ev in self.late_recovered:
+            s.send(ev)
+        self.late_recovered = []
         if s.role != "application" or s.arm is None:
             s.send(m.Reply.fail(req.id, ReturnId.NOT_OWNER, "observers own no arm"))
             return True

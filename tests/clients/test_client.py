@@ -11,6 +11,7 @@ import pytest
 from clients.client import (
     Client,
     CommandFailed,
+    CommandOutcomeUnknown,
     CommandRefused,
     ConnectionLost,
     connect,
@@ -299,6 +300,67 @@ async def test_connection_loss_fails_pending_calls(server: FakeServer) -> None:
     with pytest.raises(ConnectionLost):
         await c.wait_done(12345)
     assert [ev async for ev in stream]  # buffered events are still read, then the end
+    await c.close()
+
+
+@pytest.mark.asyncio
+async def test_connection_loss_is_typed(server: FakeServer) -> None:
+    """A waiter on an accepted command learns its outcome is unknown (not just 'lost')."""
+    server.silent_ops = {"dwell"}
+    c = await app_client(server)
+    cmd = await c.dwell(1.0)  # accepted, never done
+    waiter = asyncio.ensure_future(c.wait_done(cmd))
+    await asyncio.sleep(0)
+    server.hang_up_on = "getState"
+    with pytest.raises(ConnectionLost) as lost:
+        await c.getState()
+    assert lost.value.code == "connection_lost"
+    with pytest.raises(CommandOutcomeUnknown) as unknown:
+        await asyncio.wait_for(waiter, TIMEOUT)
+    err = unknown.value
+    assert (err.cmd, err.arm, err.code, err.cause) == (
+        cmd,
+        "arm1",
+        "outcome_unknown",
+        "connection_lost",
+    )
+    with pytest.raises(CommandOutcomeUnknown):  # asked after the loss: the same answer
+        await c.wait_done(cmd)
+    await c.close()
+    d = await app_client(server)
+    await d.close()
+    with pytest.raises(ConnectionLost) as closed:
+        await d.getState()
+    assert closed.value.code == "closed"
+
+
+@pytest.mark.asyncio
+async def test_recovered_failures_are_kept_apart(server: FakeServer) -> None:
+    """After a daemon restart, failures of the old run's commands come with the hello; they
+    are in ``recovered`` when connect returns and never settle this session's commands, even
+    under the same id."""
+    server.recovered = [
+        m.FailedEvent(
+            arm="arm1",
+            t=0.1,
+            cmd=cid,
+            rc=ReturnId.DAEMON_RESTARTED,
+            code="daemon_restarted",
+            reason="daemon_restarted: queued",
+            recovered=True,
+        )
+        for cid in (2, 3)
+    ]
+    c = await app_client(server)
+    assert [ev.cmd for ev in c.recovered] == [2, 3]
+    assert all(ev.code == "daemon_restarted" for ev in c.recovered)
+    # one that arrives after this session queued a command under the same id (2)
+    server.late_recovered = [server.recovered[0]]
+    server.recovered = []
+    cmd = await c.dwell(0.0)
+    assert cmd == 2
+    done = await c.wait_done(cmd, timeout=TIMEOUT)  # not CommandFailed
+    assert done.cmd == 2 and [ev.cmd for ev in c.recovered] == [2, 3, 2]
     await c.close()
 
 

@@ -274,10 +274,13 @@ class Rig:
         speed: float = SPEED,
         method: str | None = None,
         sim_kw: dict[str, Any] | None = None,
+        daemon_kw: dict[str, Any] | None = None,
     ) -> None:
         self.config = config
         self.sim_kw = dict(sim_kw or {})
         """Extra arguments of the :class:`SimServer` (e.g. ``feedback_delay_s``)."""
+        self.daemon_kw = dict(daemon_kw or {})
+        """Extra arguments of the :class:`PlannerDaemon` (e.g. ``journal``)."""
         self.cell = cell
         self.q_start = q_start
         self.speed = speed
@@ -323,7 +326,9 @@ class Rig:
             controllers=controllers,
             time_scale=self.speed,
             cell=self.cell,
+            **self.daemon_kw,
         )
+        self._daemon_stopped = False
         await self.daemon.start()
         if wait_ready:
             await self.wait_ready()

@@ -28,6 +28,7 @@ REQUEST_ARGS: dict[str, dict[str, Any]] = {
     "taskBegin": {"task": "serve-1"},
     "taskEnd": {"task": "serve-1"},
     "dwell": {"seconds": 0.5},
+    "getStatus": {},
     "clearAlarms": {},
     "getActiveAlarm": {},
     "getFeedbackPosJoint": {},
@@ -122,6 +123,41 @@ def replies() -> list[m.Reply]:
                 maxLine=65536,
             ),
         ),
+        m.Reply.ok(
+            15,
+            session=m.SessionInfo(
+                server="cospace/0.1.0",
+                role="application",
+                arm="arm1",
+                arms=("arm1", "arm2"),
+                maxLine=65536,
+                recovered=2,
+            ),
+        ),
+        m.Reply.ok(
+            16,
+            status=m.PlannerStatus(
+                state="recovering",
+                reason="waiting for the position of arm1",
+                since=0.0,
+                arms=(
+                    m.ArmStatus(
+                        arm="arm1",
+                        positionKnown=False,
+                        connected=True,
+                        state="IDLE",
+                        queued=0,
+                        faults=("recovering",),
+                    ),
+                ),
+                recovered=(
+                    m.RecoveredCommand(
+                        arm="arm1", cmd=12, op="dwell", inFlight=True, reported=False
+                    ),
+                ),
+            ),
+        ),
+        m.Reply.ok(17, state=0x11),
         m.Reply.fail(14, ReturnId.NOT_OWNER, "arm1 is owned by another session", field="arm"),
         m.Reply.fail(None, ReturnId.BAD_REQUEST, "malformed JSON"),
         m.Reply.fail("x", ReturnId.NOT_IMPLEMENTED, "moveLinearCartesianAbs"),
@@ -139,6 +175,14 @@ def events() -> list[m.EventBase]:
         m.StartedEvent(cmd=3, controllerCmd="wp-1", origin="wp", **c),
         m.DoneEvent(cmd=3, **c),
         m.FailedEvent(cmd=3, rc=ReturnId.NG, code="NG", reason="controller fault", **c),
+        m.FailedEvent(
+            cmd=3,
+            rc=ReturnId.DAEMON_RESTARTED,
+            code="daemon_restarted",
+            reason="daemon_restarted: in flight",
+            recovered=True,
+            **c,
+        ),
         m.TaskDoneEvent(task="serve-1", **c),
         m.ArmStateEvent(state="WAIT", **c),
         m.PositionEvent(pos=Q6, seq=17, **c),
@@ -153,9 +197,11 @@ def reports() -> list[m.ReportBase]:
         m.ReportFeedback(seq=0, t=0.008, pos=Q6),
         m.ReportFeedback(arm="arm2", seq=2**40, t=1.0, pos=Q6),
         m.ReportDone(cmd=7, t=2.0),
+        m.ReportDone(cmd=8, t=2.5, feedbackSeq=49),
         m.ReportFailed(
             cmd="c-9", rc=ReturnId.NOT_SV_ON_ERR, code="NOT_SV_ON_ERR", reason="servo off", t=3
         ),
+        m.ReportFailed(cmd="c-10", reason="stopped", t=3.5, feedbackSeq=0),
         m.ReportFault(
             code="collision", reason="arm1 and arm2 touch (3.2 mm deep)", active=True, t=4.5
         ),
