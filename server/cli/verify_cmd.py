@@ -1,19 +1,24 @@
 """``cospace verify random``: randomised ground-truth verification of a cell (see
-:mod:`server.harness.verify`); ``cospace verify faults``: the same under feedback-link faults
-(:mod:`server.harness.faults`).  Exit code 0 when no scenario failed (with ``--no-avoidance``:
-when collisions were seen, i.e. the check itself can fail), 1 otherwise."""
+:mod:`server.harness.verify`); ``cospace verify faults``: the same under feedback-link and
+controller faults (:mod:`server.harness.faults`); ``cospace verify tcp``: socket and process
+faults over loopback TCP, the daemon and simulator as real processes for SIGKILL
+(:mod:`server.harness.tcp_faults`).  Exit code 0 when no scenario failed (with
+``--no-avoidance``: when collisions were seen, i.e. the check itself can fail), 1 otherwise."""
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 from robots.cell import CellFileError, load_cell
 from server.cli.bench_cmd import DEFAULT_CELL
 from server.cli.cell_cmd import EXIT_BAD_CELL
 from server.core.methods import METHOD_NAMES
+from server.harness import tcp_faults
 from server.harness.faults import all_kept, fault_matrix, format_table
 from server.harness.verify import VerifyReport, verify_random
 
@@ -89,6 +94,28 @@ def run_faults(args: argparse.Namespace) -> int:
     return 0 if all_kept(rows) else 1
 
 
+def run_tcp(args: argparse.Namespace) -> int:
+    """Entry of ``cospace verify tcp``: the TCP fault matrix; exit 0 when every run kept its
+    promises (no collision, no lost command, its own checks passed)."""
+    try:
+        load_cell(args.cell)
+    except CellFileError as err:
+        print(f"cospace verify: {err}", file=sys.stderr)
+        return EXIT_BAD_CELL
+    with tempfile.TemporaryDirectory(prefix="cospace-verify-tcp-") as tmp:
+        work = Path(args.workdir) if args.workdir is not None else Path(tmp)
+        rows = asyncio.run(tcp_faults.tcp_matrix(args.cell, args.runs, work, speed=args.speed))
+    if args.json:
+        print(json.dumps([r.as_json() for r in rows]))
+    else:
+        print(f"cell {args.cell}, {args.runs} runs per fault, speed {args.speed:g}")
+        print(tcp_faults.format_tcp_table(rows))
+        for r in rows:
+            for p in r.problems:
+                print(f"  {r.fault}: {p}")
+    return 0 if tcp_faults.all_kept(rows) else 1
+
+
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``verify random``."""
     p = subparsers.add_parser("verify", help="randomised ground-truth verification")
@@ -108,3 +135,17 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     f.add_argument("--method", choices=METHOD_NAMES, default="allocation")
     f.add_argument("--json", action="store_true", help="print a JSON list of rows")
     f.set_defaults(func=run_faults)
+    t = sub.add_parser(
+        "tcp", help="link cut, app disconnect and daemon SIGKILL over loopback TCP (the matrix)"
+    )
+    t.add_argument("--cell", type=Path, default=DEFAULT_CELL, metavar="FILE")
+    t.add_argument("--runs", type=int, default=3, metavar="N", help="runs per fault")
+    t.add_argument(
+        "--speed",
+        type=float,
+        default=5.0,
+        help="sim (and planner) seconds per wall second (the SIGKILL runs use at most 1)",
+    )
+    t.add_argument("--workdir", default=None, help="keep logs, journal and audit log here")
+    t.add_argument("--json", action="store_true", help="print a JSON list of rows")
+    t.set_defaults(func=run_tcp)
