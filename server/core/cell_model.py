@@ -191,13 +191,17 @@ class CellModel:
         q_start: FloatArray,
         X_target: FloatArray | None = None,
         q_target: FloatArray | None = None,
+        *,
+        joint_line: bool = False,
     ) -> PathSweep:
         """Sweep of arm ``arm`` from ``q_start`` to a target pose or configuration (path model).
 
+        ``joint_line``: a straight line in joint space to ``q_target`` whatever the arm's path
+        model (a ``movePTPJointAbs`` target, which controllers move in joint space).
         Raises :class:`PathError` (unreachable, branch flip) or :class:`OutOfWorkspace`.
         """
         a = self.arms[arm]
-        if a.path_model == "joint":
+        if a.path_model == "joint" or (joint_line and q_target is not None):
             if q_target is None:
                 if X_target is None:
                     raise ValueError("a target pose or configuration is needed")

@@ -620,11 +620,18 @@ class Planner:
         return out
 
     def head_sweep(self, rec: ArmRecord) -> PathSweep:
-        """Sweep of ``rec``'s head motion from where the arm stands (cached until it moves)."""
+        """Sweep of ``rec``'s head motion from where the arm stands (cached until it moves).
+
+        An application's joint target (``movePTPJointAbs``, ``goHome``, ...) is modelled as
+        a straight line in joint space, as controllers execute it, whatever the arm's path
+        model; a tool-pose target follows the arm's path model.
+        """
         head = rec.head
         assert isinstance(head, PtpMove) and rec.q is not None
         if rec.head_sweep is None:
-            rec.head_sweep = self.cell.sweep(rec.index, rec.q, X_target=head.X_WT, q_target=head.q)
+            rec.head_sweep = self.cell.sweep(
+                rec.index, rec.q, X_target=head.X_WT, q_target=head.q, joint_line=True
+            )
         return rec.head_sweep
 
     def _try_move(self, rec: ArmRecord, head: PtpMove, out: list[Action], now: float) -> bool:
@@ -673,6 +680,8 @@ class Planner:
         out: list[Action],
         now: float,
     ) -> None:
+        if isinstance(cmd, PtpMove) and cmd.origin != "app" and sweep is not None:
+            cmd = _follow(cmd, sweep)
         if sweep is not None and self.method.reserves:
             # The rule every released motion obeys: its whole sweep is reserved first.
             self.table.reserve(rec.index, sweep.elements)
@@ -693,7 +702,9 @@ class Planner:
         """A planner-made move of ``rec`` to configuration ``q`` (waiting position, step-aside).
 
         Sent the way the arm's controller moves along the modelled path: as a tool pose
-        (``movePTPCartesianAbs``) to a ``linear`` arm, as joint angles to a ``joint`` arm.
+        (``movePTPCartesianAbs``) to a ``linear`` arm, as joint angles to a ``joint`` arm;
+        on release, a move whose sweep is a joint-space line (a waiting position on the way
+        of a joint target) is sent as joint angles whatever the arm's path model.
         """
         rec.generated += 1
         cmd_id = f"{rec.name}:{origin}:{rec.generated}"
@@ -705,6 +716,15 @@ class Planner:
     def events_for(self, actions: list[Action], arm: str) -> list[PlannerEvent]:
         """The events among ``actions`` addressed to ``arm`` (convenience for callers and tests)."""
         return [a.event for a in actions if isinstance(a, Notify) and a.arm == arm]
+
+
+def _follow(cmd: PtpMove, sweep: PathSweep) -> PtpMove:
+    """A planner-made move sent so that the controller moves along ``sweep``: a joint-space
+    sweep (e.g. a waiting position on the way of a joint target) as joint angles, whatever the
+    arm's path model; a tool-line sweep as the tool pose it ends in."""
+    if sweep.model == "joint" and cmd.q is None:
+        return PtpMove(cmd.id, q=sweep.q[-1].copy(), origin=cmd.origin, label=cmd.label)
+    return cmd
 
 
 def _same_q(a: FloatArray, b: FloatArray) -> bool:

@@ -64,8 +64,9 @@ from server.daemon.service import PlannerDaemon
 from sim_backend.mli_server import SimServer, solve_start_q
 
 FloatArray = npt.NDArray[np.float64]
-Key = tuple[str, Any]
-"""(arm, command id as the application sent it)."""
+Key = tuple[int, str, Any]
+"""(daemon run, arm, command id as the application sent it): a restarted daemon's sessions
+number their commands from the start again, so ids alone repeat across runs."""
 
 REPO = Path(__file__).resolve().parents[2]
 """The source tree the subprocesses import (put first on their PYTHONPATH)."""
@@ -172,8 +173,10 @@ def start_q(config: CellConfig) -> dict[str, FloatArray]:
 class Apps:
     """Application and observer clients of one daemon, tracking every command's outcome."""
 
-    def __init__(self, run: TcpRun) -> None:
+    def __init__(self, run: TcpRun, epoch: int = 0) -> None:
         self.run = run
+        self.epoch = epoch
+        """Which daemon run these clients talk to (0, then 1 after a restart)."""
         self.clients: list[Client] = []
         self.waiters: list[asyncio.Task[None]] = []
         self.events: list[tuple[float, m.EventBase]] = []
@@ -215,12 +218,12 @@ class Apps:
 
     def track(self, app: Client, cid: Any) -> Any:
         """Count command ``cid`` of ``app`` as accepted and follow its outcome; returns it."""
-        self.run.accepted.add((app.arm or "", cid))
+        self.run.accepted.add((self.epoch, app.arm or "", cid))
         self.waiters.append(asyncio.get_running_loop().create_task(self._track(app, cid)))
         return cid
 
     async def _track(self, app: Client, cid: Any) -> None:
-        key = (app.arm or "", cid)
+        key = (self.epoch, app.arm or "", cid)
         try:
             await app.wait_done(cid, timeout=TIMEOUT_S)
             self.run.done.add(key)
@@ -350,9 +353,9 @@ async def app_disconnect_run(config: CellConfig, cell: CellModel, speed: float) 
         # the application's own waiters died with it; count what the observer saw
         for t, ev in apps.events:
             if isinstance(ev, m.DoneEvent) and ev.arm == "arm1":
-                run.done.add(("arm1", ev.cmd))
+                run.done.add((0, "arm1", ev.cmd))
             elif isinstance(ev, m.FailedEvent) and ev.arm == "arm1":
-                run.failed[("arm1", ev.cmd)] = ev.reason
+                run.failed[(0, "arm1", ev.cmd)] = ev.reason
             elif isinstance(ev, m.StartedEvent) and ev.cmd in ids[1:] and t > t_close:
                 run.problems.append(f"queued command {ev.cmd} released after the app left")
 
@@ -491,7 +494,7 @@ async def sigkill_run(cell_file: Path, workdir: Path, speed: float = 1.0) -> Tcp
         unknown = run.accepted - run.done - set(run.failed)
         run.notes["outcome_unknown_at_kill"] = len(unknown)
         await apps.close()
-        apps = Apps(run)
+        apps = Apps(run, epoch=1)
         t_restart = time.time()
         second = await Proc(serve_args, workdir / "serve-2.log").start()
         procs.append(second)
@@ -512,7 +515,7 @@ async def sigkill_run(cell_file: Path, workdir: Path, speed: float = 1.0) -> Tcp
         for arm in TABLE3:
             app = await apps.connect(port, config, arm, "application")
             for ev in app.recovered:
-                recovered[(arm, ev.cmd)] = ev
+                recovered[(0, arm, ev.cmd)] = ev
             apps.track(app, await app.dwell(0.1))  # the arm works again
         for key, ev in recovered.items():
             if key not in unknown:
