@@ -125,7 +125,7 @@ class CellModel:
         self.cws_lo, self.cws_hi = (grid.lo, grid.hi)
         self.common_count = int(np.count_nonzero(self.common_mask))
         self._occ_cache: dict[tuple[int, bytes], IntArray] = {}
-        self._sweep_cache: OrderedDict[tuple[int, float, bytes, bytes, bytes], PathSweep] = (
+        self._sweep_cache: OrderedDict[tuple[int, float, bytes, bytes, bytes, bool], PathSweep] = (
             OrderedDict()
         )
 
@@ -223,13 +223,17 @@ class CellModel:
         q_start: FloatArray,
         X_target: FloatArray | None = None,
         q_target: FloatArray | None = None,
+        *,
+        joint_line: bool = False,
     ) -> PathSweep:
         """Sweep of arm ``arm`` from ``q_start`` to a target pose or configuration (path model).
 
+        ``joint_line``: a straight line in joint space to ``q_target`` whatever the arm's path
+        model (a ``movePTPJointAbs`` target, which controllers move in joint space).
         Raises :class:`PathError` (unreachable, branch flip) or :class:`OutOfWorkspace`.
-        Successful sweeps are cached per exact (arm, start, target) for a cyclic program's next
-        round (at most SWEEP_CACHE, least recently used first out): a sweep depends on nothing
-        else (and the arm's tracking margin), and its arrays are read-only.
+        Successful sweeps are cached per exact (arm, start, target, ``joint_line``) for a cyclic
+        program's next round (at most SWEEP_CACHE, least recently used first out): a sweep
+        depends on nothing else (and the arm's tracking margin), and its arrays are read-only.
         """
         key = (
             arm,
@@ -237,12 +241,13 @@ class CellModel:
             np.asarray(q_start, dtype=np.float64).tobytes(),
             b"" if X_target is None else np.asarray(X_target, dtype=np.float64).tobytes(),
             b"" if q_target is None else np.asarray(q_target, dtype=np.float64).tobytes(),
+            joint_line,
         )
         hit = self._sweep_cache.get(key)
         if hit is not None:
             self._sweep_cache.move_to_end(key)
             return hit
-        sw = self._sweep(arm, q_start, X_target, q_target)
+        sw = self._sweep(arm, q_start, X_target, q_target, joint_line)
         for arr in (sw.q, sw.s, sw.tool_xyz, sw.elements, sw.first_segment, sw.last_segment):
             arr.setflags(write=False)
         sw.segment_chord.setflags(write=False)
@@ -259,9 +264,10 @@ class CellModel:
         q_start: FloatArray,
         X_target: FloatArray | None,
         q_target: FloatArray | None,
+        joint_line: bool = False,
     ) -> PathSweep:
         a = self.arms[arm]
-        if a.path_model == "joint":
+        if a.path_model == "joint" or (joint_line and q_target is not None):
             if q_target is None:
                 if X_target is None:
                     raise ValueError("a target pose or configuration is needed")

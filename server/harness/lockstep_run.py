@@ -26,6 +26,7 @@ from server.core.events import Action, Done, Failed, Notify, Rejected, Release, 
 from server.core.methods.base import Method
 from server.core.planner import Planner
 from sim_backend import events as sim_events
+from sim_backend.controller import PathDeviation
 from sim_backend.lockstep import FeedbackFaults, LockstepSim
 
 FloatArray = npt.NDArray[np.float64]
@@ -83,13 +84,20 @@ def run_programs(
     check_invariants: bool = True,
     feedback_delay_s: float | None = None,
     on_action: Callable[[Action, float], None] | None = None,
+    deviations: dict[str, PathDeviation] | None = None,
+    on_step: Callable[[float, LockstepSim, Planner], bool] | None = None,
 ) -> RunResult:
     """Run ``programs`` (per arm) from ``q_start`` with ``method``; returns the measurements.
 
     ``feedback_delay_s`` overrides the cell's feedback delay (s); ``on_action``, if given, sees
-    every planner action with the time (s) it was produced.
+    every planner action with the time (s) it was produced; ``deviations`` makes arms'
+    controllers leave the modelled path; ``on_step``, if given, is called after every sampling
+    step with the time (s), the simulator (ground truth) and the planner, and ends the run
+    early by returning True (the run then counts as not completed unless it was).
     """
-    sim = LockstepSim(config, q_start, feedback_delay_s=feedback_delay_s, faults=faults)
+    sim = LockstepSim(
+        config, q_start, feedback_delay_s=feedback_delay_s, faults=faults, deviations=deviations
+    )
     planner = Planner(cell, method)
     dt = config.timing.sampling_period_s
     start_times = start_times or {}
@@ -151,6 +159,8 @@ def run_programs(
         now = k * dt
         for ev in sim.advance(now):
             if isinstance(ev, sim_events.Feedback):
+                # numbered by measurement instant k (seq k + 1; the start report is 0); a
+                # controller event at instant k comes before that instant's measurement
                 seq = round(ev.t_measured / dt) + 1
                 handle(planner.feedback(ev.arm, ev.q, now, seq=seq), now)
             elif isinstance(ev, sim_events.Started):
@@ -164,10 +174,13 @@ def run_programs(
                     cid, t0 = open_box.pop(ev.arm)
                     lab, origin = labels.get((ev.arm, cid), (cid, "app"))
                     chart.append(ChartBox(ev.arm, lab, origin, t0, ev.t))
-                handle(planner.motion_done(ev.arm, ev.cmd_id, now), now)
+                # reports measured before this instant (seq <= k) show the arm mid-motion
+                done_seq = round(ev.t / dt)
+                handle(planner.motion_done(ev.arm, ev.cmd_id, now, seq=done_seq), now)
             elif isinstance(ev, sim_events.Failed):
                 open_box.pop(ev.arm, None)
-                handle(planner.motion_failed(ev.arm, ev.cmd_id, ev.reason, now), now)
+                fail_seq = round(ev.t / dt)
+                handle(planner.motion_failed(ev.arm, ev.cmd_id, ev.reason, now, fail_seq), now)
         handle(planner.tick(now), now)
         feed_programs(now)
         if check_invariants and planner.method.reserves:
@@ -182,6 +195,8 @@ def run_programs(
             and sim.idle()
         ):
             finished = True
+            break
+        if on_step is not None and on_step(now, sim, planner):
             break
     stats = sim.stats
     return RunResult(

@@ -273,8 +273,14 @@ class Rig:
         *,
         speed: float = SPEED,
         method: str | None = None,
+        sim_kw: dict[str, Any] | None = None,
+        daemon_kw: dict[str, Any] | None = None,
     ) -> None:
         self.config = config
+        self.sim_kw = dict(sim_kw or {})
+        """Extra arguments of the :class:`SimServer` (e.g. ``feedback_delay_s``)."""
+        self.daemon_kw = dict(daemon_kw or {})
+        """Extra arguments of the :class:`PlannerDaemon` (e.g. ``journal``)."""
         self.cell = cell
         self.q_start = q_start
         self.speed = speed
@@ -308,6 +314,7 @@ class Rig:
                 speed=self.speed,
                 ports={arm: 0 for arm in ARMS},
                 q_start=self.q_start,
+                **self.sim_kw,
             )
             await self.sim.start()
             controllers = {arm: ("127.0.0.1", p) for arm, p in self.sim.ports.items()}
@@ -319,7 +326,9 @@ class Rig:
             controllers=controllers,
             time_scale=self.speed,
             cell=self.cell,
+            **self.daemon_kw,
         )
+        self._daemon_stopped = False
         await self.daemon.start()
         if wait_ready:
             await self.wait_ready()
