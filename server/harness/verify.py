@@ -152,7 +152,13 @@ class ScenarioGenerator:
                 occupied.append(occ)
                 break
             else:
-                raise RuntimeError(f"no free start pose for {a.name}")
+                # no random pose on its own side is clear of the others' starts (a small arm
+                # beside a big one): start at the arm's home pose, which a cell keeps clear
+                occ = cell.occupancy(a.index, a.home_q)
+                if any(np.intersect1d(occ, o).size for o in occupied):
+                    raise RuntimeError(f"seed {seed}: no free start pose for {a.name}")
+                q_start[a.name] = a.home_q.copy()
+                occupied.append(occ)
         for a in cell.arms:
             steps: list[ProgramStep] = []
             q_prev = q_start[a.name]

@@ -26,6 +26,7 @@ Which arm steps aside:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -58,7 +59,7 @@ STEP_DISTANCES = tuple(0.025 * k for k in range(1, 17))
 """Candidate step-aside distances (m): 25 mm to 400 mm in element-sized steps."""
 PLAN_CACHE = 64
 """Step-aside plans remembered (per unchanged cell state; see ``plan_step_aside``)."""
-MAX_STEP_ASIDES = 6
+MAX_STEP_ASIDES = 12
 """Step-asides made for the same waiting commands before the deadlock is reported as
 unresolved (the waiting arms say so) instead of moving the other arm again and again."""
 
@@ -206,23 +207,49 @@ class Allocation(Method):
         Plans are remembered for an unchanged cell (same positions, motions, heads and
         holdings), so a deadlock that nothing can resolve costs one search, not one per tick.
         """
-        key = (arm, tuple(waiters), self._snapshot())
+        return self._cached(("waiters", arm, tuple(waiters)), arm, self.waiters_need, waiters)
+
+    def plan_clearance(self, arm: int, elements: IntArray, tag: object) -> StepAside | None:
+        """The step-aside of ``arm`` that frees the most of ``elements`` soonest, or None."""
+        return self._cached(("clear", arm, tag), arm, lambda _w: elements, [])
+
+    def _cached(
+        self,
+        tag: tuple[object, ...],
+        arm: int,
+        need_of: Callable[[list[int]], IntArray],
+        waiters: list[int],
+    ) -> StepAside | None:
+        key = (tag, self._snapshot())
         if key in self._plans:
             return self._plans[key]
         if len(self._plans) >= PLAN_CACHE:
             self._plans.clear()
-        plan = self._plan_step_aside(arm, waiters)
+        plan = self._plan_step_aside(arm, need_of(waiters))
         self._plans[key] = plan
         return plan
 
-    def _plan_step_aside(self, arm: int, waiters: list[int]) -> StepAside | None:
+    def home_way(self, arm: int) -> IntArray | None:
+        """Elements of ``arm``'s joint-space way to its home pose (None: no such way)."""
+        p = self.planner
+        rec = p.arms[arm]
+        if rec.q is None:
+            return None
+        try:
+            return p.cell.sweep(
+                arm, rec.q, q_target=p.cell.arms[arm].home_q, joint_line=True
+            ).elements
+        except PathError:
+            return None
+
+    def _plan_step_aside(self, arm: int, need_all: IntArray) -> StepAside | None:
+        """The step-aside of ``arm`` leaving the fewest of ``need_all`` blocked, soonest."""
         p = self.planner
         rec = p.arms[arm]
         if rec.q is None:
             return None
         cell = p.cell
         kin = cell.arms[arm].kin
-        need_all = self.waiters_need(waiters)
         needed = intsets.intersect(p.table.of(arm), need_all)
         if needed.size == 0:
             return None
@@ -249,7 +276,8 @@ class Allocation(Method):
                     break
         if not any(c[0] == 0 for c in candidates):
             # No axis step frees everything (thick links, an arm parked deep in the shared
-            # area): the arm's home pose, out of the shared area in a sane cell, is a candidate.
+            # area): the arm's home pose, out of the shared area in a sane cell, is a candidate,
+            # reached along a joint-space line.
             home = cell.arms[arm].home_q
             rest = cell.occupancy(arm, home)
             left = int(intsets.intersect(rest, need_all).size)
@@ -258,11 +286,13 @@ class Allocation(Method):
                 dur = move_duration(dist, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
                 candidates.append((left, dur, float(len(STEP_DIRECTIONS)), kin.fk(home), home))
         candidates.sort(key=lambda c: (c[0], c[1], c[2]))
-        for left, dur, _di, _X, q_t in candidates:
+        for left, dur, kind, _X, q_t in candidates:
             if left >= needed.size:
                 break  # blocks as much of the waiters' paths as now: pointless
             try:
-                sw = cell.sweep(arm, rec.q, q_target=q_t)
+                # home is reached in joint space (sent as joint angles): a straight tool line
+                # from deep in the shared area back to the rest pose often has no IK solution
+                sw = cell.sweep(arm, rec.q, q_target=q_t, joint_line=kind == len(STEP_DIRECTIONS))
             except PathError:
                 continue
             if not p.table.is_free_for(arm, sw.elements):
@@ -296,7 +326,11 @@ class Allocation(Method):
             if plan is not None and not p.table.is_free_for(arm, plan.sweep.elements):
                 self._plans.clear()  # a remembered plan no longer fits: plan afresh
                 plan = self.plan_step_aside(arm, waiters)
+        if plan is None and rec.state == "IDLE" and self._step_count.get(key, 0) < MAX_STEP_ASIDES:
+            plan, arm = self._clear_way_home(arm, waiters)
+            rec = p.arms[arm]
         if plan is None:
+            rec = p.arms[found[0]]
             if key not in self._unresolved:
                 self._unresolved.add(key)
                 why = (
@@ -320,6 +354,22 @@ class Allocation(Method):
             rec.head_wp_used = True  # from the new place it goes straight to its target
         p._release(rec, plan.move, for_cmd, plan.sweep, out, now)
         return True
+
+    def _clear_way_home(self, idle: int, waiters: list[int]) -> tuple[StepAside | None, int]:
+        """Case (2) with no step-aside for the idle arm: a waiter stands on the idle arm's way
+        home, so that waiter backs off first (it has to wait anyway); ``(plan, its arm)``."""
+        p = self.planner
+        way = self.home_way(idle)
+        if way is None:
+            return None, idle
+        for w in waiters:
+            held = intsets.intersect(p.table.of(w), way)
+            if held.size == 0:
+                continue
+            plan = self.plan_clearance(w, way, ("home", idle))
+            if plan is not None:
+                return plan, w
+        return None, idle
 
 
 def _find_cycle(graph: dict[int, tuple[int, ...]]) -> list[int] | None:

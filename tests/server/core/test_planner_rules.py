@@ -376,7 +376,7 @@ def test_an_unresolvable_deadlock_is_planned_once_not_every_tick(  # type: ignor
     dozens of IK solutions and sweeps): the plan for an unchanged cell is remembered."""
     calls: list[int] = []
 
-    def no_plan(self, arm, waiters):  # type: ignore[no-untyped-def]
+    def no_plan(self, arm, need):  # type: ignore[no-untyped-def]
         calls.append(arm)
         return None
 
@@ -405,10 +405,9 @@ def test_a_step_aside_lands_clear_of_the_waiters_whole_path(paper_cell) -> None:
     seen: list[tuple[int, int, bool]] = []
     plan_once = method._plan_step_aside
 
-    def spy(arm, waiters):  # type: ignore[no-untyped-def]
-        path = method.waiters_need(waiters)
+    def spy(arm, path):  # type: ignore[no-untyped-def]
         blocked_now = np.intersect1d(p.table.of(arm), path).size
-        plan = plan_once(arm, waiters)
+        plan = plan_once(arm, path)
         if plan is not None:
             after = np.intersect1d(paper_cell.occupancy(arm, plan.sweep.q[-1]), path).size
             seen.append((blocked_now, after, plan.frees_all))
