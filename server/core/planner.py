@@ -397,7 +397,8 @@ class Planner:
         if X.shape != (4, 4) or not np.all(np.isfinite(X)):
             return "bad_command", "X_WT must be a finite 4x4 homogeneous matrix (m)"
         R = X[:3, :3]
-        if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        # np.allclose(R.T @ R, I, atol=1e-6) and det R > 0, without their call overhead
+        if not bool((np.abs(R.T @ R - _EYE3) <= _ORTHO_TOL).all()) or _det3(R) < 0:
             return "bad_command", "X_WT rotation is not orthonormal"
         seed = rec.last_q_target if rec.last_q_target is not None else rec.q
         if seed is None:
@@ -626,6 +627,17 @@ class Planner:
         return [a.event for a in actions if isinstance(a, Notify) and a.arm == arm]
 
 
+_EYE3 = np.eye(3)
+_ORTHO_TOL = 1e-6 + 1e-5 * _EYE3
+"""``np.allclose``'s tolerance (atol 1e-6 + rtol 1e-5 of the identity) per entry."""
+
+
+def _det3(R: FloatArray) -> float:
+    """Determinant of a 3x3 matrix."""
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    return float(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g))
+
+
 def _locate(samples: FloatArray, q: FloatArray, start: int) -> tuple[int, float]:
     """Segment of the polyline ``samples`` (k, nq) nearest to ``q``, at or after ``start``.
 
@@ -635,11 +647,10 @@ def _locate(samples: FloatArray, q: FloatArray, start: int) -> tuple[int, float]
     if len(samples) == 1:
         return 0, float(np.max(np.abs(q - samples[0])))
     a = samples[start:-1]
-    b = samples[start + 1 :]
-    ab = b - a
-    den = np.maximum(np.sum(ab * ab, axis=1), 1e-18)
-    t = np.clip(np.sum((q - a) * ab, axis=1) / den, 0.0, 1.0)
+    ab = samples[start + 1 :] - a
+    den = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
+    t = np.minimum(np.maximum(np.einsum("ij,ij->i", q - a, ab) / den, 0.0), 1.0)
     p = a + t[:, None] * ab
-    d = np.max(np.abs(p - q), axis=1)
-    j = int(np.argmin(d))
+    d = np.abs(p - q).max(axis=1)
+    j = int(d.argmin())
     return start + j, float(d[j])
