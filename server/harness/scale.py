@@ -1,15 +1,17 @@
 """How the planner's and the simulator's costs grow (``cospace bench scale``), measured.
 
 Cells are generated: ``n`` arms of one model on a ring of radius :data:`RING_RADIUS_MM` around
-the origin of W, each facing the centre, and a cubic common workspace box centred on the ring
-(1 m³: 1000 mm sides, 8 m³: 2000 mm; the bottom face at :data:`BOX_BOTTOM_MM`).  The first arm
+the origin of W, each facing the centre, and a common workspace box 1 m x 1 m around the ring
+centre, from :data:`BOX_BOTTOM_MM` up, 1 m high for 1 m³ and 8 m high for 8 m³: the added
+7 m³ lie above every arm's reach, so they are empty workspace, the case the planner's cost must
+not grow with.  The first arm
 moves on a straight tool line of a given length across its own front (tool down), back and
 forth; every other arm stands in front of its own base.  Each case changes one parameter of
 the baseline (2 arms, 25 mm voxels, 1 m³, 300 mm move, HP3J arms):
 
 - ``arms``: 2, 4, 8;
 - ``voxel_mm``: 25, 12.5, 10;
-- ``workspace_m3``: 1, 8 (the same arms and moves: the extra elements are empty);
+- ``workspace_m3``: 1, 8 (the same arms and moves: the extra 448 000 elements are empty);
 - ``move_mm``: 100, 300, 1000 (UR5 arms: an HP3J reaches ~0.7 m, too short for a 1 m line).
 
 For each case the admission, feedback and deadlock-check latencies of method 2 are measured as
@@ -81,9 +83,10 @@ FIGURES = ("admission_us", "feedback_us", "deadlock_us")
 def ring_cell(
     arms: int, voxel_mm: float, workspace_m3: float, model: str = "hp3j", name: str = ""
 ) -> CellConfig:
-    """A generated cell (see module docstring): ``arms`` arms of ``model`` on the ring."""
-    side = 1000.0 * workspace_m3 ** (1.0 / 3.0)
-    half = side / 2.0
+    """A generated cell (see module docstring): ``arms`` arms of ``model`` on the ring, the
+    common workspace 1 m x 1 m around the ring centre and ``workspace_m3`` m high."""
+    half = 500.0
+    height = 1000.0 * workspace_m3
     entries = []
     for i in range(arms):
         ang = 2.0 * math.pi * i / arms
@@ -107,7 +110,7 @@ def ring_cell(
         "workspace": {
             "common": {
                 "min_mm": [-half, -half, BOX_BOTTOM_MM],
-                "max_mm": [half, half, BOX_BOTTOM_MM + side],
+                "max_mm": [half, half, BOX_BOTTOM_MM + height],
             },
             "voxel_mm": voxel_mm,
             "sphere_radius_mm": SPHERE_RADIUS_MM.get(model, 50.0),
@@ -148,8 +151,7 @@ class Scene:
     standing: dict[str, FloatArray]
 
 
-def line_scene(cell: CellModel, length_mm: float, mover: int = 0) -> Scene:
-    """The mover's ``length_mm`` line across its front and every other arm at rest."""
+def _standing(cell: CellModel, mover: int) -> dict[str, FloatArray]:
     standing: dict[str, FloatArray] = {}
     for a in cell.arms:
         if a.index == mover:
@@ -158,20 +160,52 @@ def line_scene(cell: CellModel, length_mm: float, mover: int = 0) -> Scene:
         if q is None:
             raise RuntimeError(f"{a.name}: no rest pose for the scale bench")
         standing[a.name] = q
+    return standing
+
+
+def _line(
+    cell: CellModel, mover: int, length_mm: float, front: float, z: float
+) -> tuple[FloatArray, tuple[FloatArray, FloatArray]] | None:
+    """Start configuration and the two end poses of the line, if both directions sweep."""
+    XA = _pose_in_front(cell, mover, (front, -length_mm / 2.0, z))
+    XB = _pose_in_front(cell, mover, (front, length_mm / 2.0, z))
+    qa = _ik(cell, mover, XA)
+    if qa is None:
+        return None
+    try:
+        fwd = cell.sweep(mover, qa, X_target=XB)
+        cell.sweep(mover, fwd.q[-1], X_target=XA)
+    except PathError:
+        return None
+    return qa, (XB, XA)
+
+
+def line_position(
+    cell: CellModel, lengths_mm: tuple[float, ...], mover: int = 0
+) -> tuple[float, float]:
+    """The first ``(front, z)`` (mm, of FRONT_MM x HEIGHT_MM) where lines of every length work,
+    so that the cases of an axis differ in the parameter only."""
     for front in FRONT_MM:
         for z in HEIGHT_MM:
-            XA = _pose_in_front(cell, mover, (front, -length_mm / 2.0, z))
-            XB = _pose_in_front(cell, mover, (front, length_mm / 2.0, z))
-            qa = _ik(cell, mover, XA)
-            if qa is None:
-                continue
-            try:
-                fwd = cell.sweep(mover, qa, X_target=XB)
-                cell.sweep(mover, fwd.q[-1], X_target=XA)
-            except PathError:
-                continue
-            return Scene(cell, mover, qa, (XB, XA), standing)
-    raise RuntimeError(f"{cell.config.name}: no {length_mm:.0f} mm line found for the mover")
+            if all(_line(cell, mover, L, front, z) is not None for L in lengths_mm):
+                return front, z
+    raise RuntimeError(f"{cell.config.name}: no place for lines of {lengths_mm} mm")
+
+
+def line_scene(
+    cell: CellModel,
+    length_mm: float,
+    mover: int = 0,
+    position: tuple[float, float] | None = None,
+) -> Scene:
+    """The mover's ``length_mm`` line across its front (at ``position`` = (front, z) mm, or the
+    first of FRONT_MM x HEIGHT_MM that works) and every other arm at rest."""
+    front, z = position if position is not None else line_position(cell, (length_mm,), mover)
+    got = _line(cell, mover, length_mm, front, z)
+    if got is None:
+        raise RuntimeError(f"{cell.config.name}: no {length_mm:.0f} mm line for the mover")
+    qa, targets = got
+    return Scene(cell, mover, qa, targets, _standing(cell, mover))
 
 
 def _ratios(case: dict[str, Stats], base: dict[str, Stats]) -> dict[str, float]:
@@ -186,14 +220,21 @@ def _ratios(case: dict[str, Stats], base: dict[str, Stats]) -> dict[str, float]:
 
 
 def planner_case(
-    arms: int, voxel_mm: float, workspace_m3: float, move_mm: float, model: str, repeat: int
+    arms: int,
+    voxel_mm: float,
+    workspace_m3: float,
+    move_mm: float,
+    model: str,
+    repeat: int,
+    position: tuple[float, float] | None = None,
 ) -> dict[str, Any]:
-    """The planner figures of one case (see module docstring)."""
+    """The planner figures of one case (see module docstring); ``position``: where the line
+    lies (:func:`line_scene`)."""
     t0 = time.perf_counter()
     config = ring_cell(arms, voxel_mm, workspace_m3, model)
     cell = CellModel(config)
     build_s = time.perf_counter() - t0
-    sc = line_scene(cell, move_mm)
+    sc = line_scene(cell, move_mm, position=position)
     name = cell.arms[sc.mover].name
     figs = planner_figures(
         cell, "allocation", name, sc.q_start, list(sc.targets), sc.standing, repeat
@@ -217,6 +258,12 @@ def planner_scaling(
     out: dict[str, list[dict[str, Any]]] = {}
     for axis, values in (axes or AXES).items():
         rows: list[dict[str, Any]] = []
+        position = None
+        if axis == "move_mm":  # one place for every length of the axis
+            probe = CellModel(
+                ring_cell(BASELINE_ARMS, BASELINE_VOXEL_MM, BASELINE_WORKSPACE_M3, MOVE_AXIS_MODEL)
+            )
+            position = line_position(probe, tuple(float(v) for v in values))
         for v in values:
             params = dict(BASELINE)
             params[axis] = v
@@ -229,6 +276,7 @@ def planner_scaling(
                 float(params["move_mm"]),
                 str(params["model"]),
                 repeat,
+                position,
             )
             row["ratio"] = _ratios(row, rows[0] if rows else row)
             rows.append(row)
@@ -242,8 +290,9 @@ def sim_speed(arms: int, seconds: float, model: str = "hp3j") -> dict[str, Any]:
     cell = CellModel(config)
     q0: dict[str, FloatArray] = {}
     lines: dict[str, tuple[FloatArray, FloatArray]] = {}
+    position = line_position(cell, (BASELINE_MOVE_MM,))
     for a in cell.arms:
-        sc = line_scene(cell, BASELINE_MOVE_MM, mover=a.index)
+        sc = line_scene(cell, BASELINE_MOVE_MM, mover=a.index, position=position)
         q0[a.name] = sc.q_start
         lines[a.name] = sc.targets
     sim = LockstepSim(config, q0)

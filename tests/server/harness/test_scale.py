@@ -35,7 +35,8 @@ def test_ring_cell_geometry() -> None:
     assert len(cell.arms) == 8
     box = cell.workspace.common
     assert not isinstance(box, str)
-    assert box.max_mm[0] - box.min_mm[0] == pytest.approx(2000.0)
+    assert box.max_mm[0] - box.min_mm[0] == pytest.approx(1000.0)
+    assert box.max_mm[2] - box.min_mm[2] == pytest.approx(8000.0)
 
 
 def test_bench_scale_cli_rejects_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
