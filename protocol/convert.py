@@ -78,9 +78,9 @@ def jointpos_to_q(pos: tuple[float, ...]) -> FloatArray:
 def q_to_jointpos(q: FloatArray) -> tuple[float, ...]:
     """``q`` (rad), shape ``(nq,)`` -> ``JointPos`` of Python floats."""
     a = np.asarray(q, dtype=np.float64).reshape(-1)
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise LocalProtocolError("joint positions must be finite")
-    return tuple(float(v) for v in a)
+    return tuple(a.tolist())
 
 
 # ---------------------------------------------------------------------------------------------
