@@ -6,9 +6,11 @@ checkout), the wall time per call of
 - ``fk_us``: forward kinematics (tool pose) of one configuration;
 - ``ik_us``: IK of a pose from a neighbouring seed (the configuration a few degrees per joint,
   about one 25 mm path sample, away), as the path sampler calls it;
-- ``occupancy_us``: the common elements occupied by one configuration (link spheres + stencil);
+- ``occupancy_us``: the common elements occupied by one configuration (link spheres + stencil),
+  computed each time (the cell's occupancy cache emptied first);
 - ``path_occupancy_300mm_us``: the sweep of a 300 mm straight tool move (IK every 25 mm,
-  refinement, per-segment occupancy and the EWS check: :meth:`CellModel.sweep`);
+  refinement, per-segment occupancy and the EWS check: :meth:`CellModel.sweep`), computed
+  each time (the cell's sweep cache emptied first);
 
 each reported as ``{"p50": ..., "p99": ...}`` in microseconds.  Configurations and moves come
 from a fixed random seed over every arm of the cell, so runs are comparable.
@@ -98,6 +100,18 @@ def _moves(cell: CellModel, rng: np.random.Generator) -> list[tuple[int, FloatAr
     return found
 
 
+def _cold_occupancy(cell: CellModel, arm: int, q: FloatArray) -> object:
+    """An occupancy computed, not taken from the cell's occupancy cache."""
+    cell.clear_occupancy_cache()
+    return cell.occupancy(arm, q)
+
+
+def _cold_sweep(cell: CellModel, arm: int, q0: FloatArray, X1: FloatArray) -> object:
+    """A sweep computed, not taken from the cell's sweep cache."""
+    cell.clear_sweep_cache()
+    return cell.sweep(arm, q0, X_target=X1)
+
+
 def bench_kinematics(cell: CellModel, repeat: int) -> dict[str, Any]:
     """Run the kinematics benchmark on ``cell``; ``repeat`` timed calls per metric."""
     rng = np.random.default_rng(RNG_SEED)
@@ -112,10 +126,10 @@ def bench_kinematics(cell: CellModel, repeat: int) -> dict[str, Any]:
         seed = np.clip(q + offset, kin.q_lower, kin.q_upper)
         fk_calls.append(partial(kin.fk, q))
         ik_calls.append(partial(kin.ik, X, seed))
-        occ_calls.append(partial(cell.occupancy, arm, q))
+        occ_calls.append(partial(_cold_occupancy, cell, arm, q))
     moves = _moves(cell, rng)
     sweep_calls: list[Callable[[], object]] = [
-        partial(cell.sweep, arm, q0, X_target=X1) for arm, q0, X1 in moves
+        partial(_cold_sweep, cell, arm, q0, X1) for arm, q0, X1 in moves
     ]
     result: dict[str, Any] = {
         "cell": cell.config.name,

@@ -217,6 +217,10 @@ class CellModel:
         """Forget every cached sweep (benchmarks of cold admission)."""
         self._sweep_cache.clear()
 
+    def clear_occupancy_cache(self) -> None:
+        """Forget every cached occupancy (benchmarks)."""
+        self._occ_cache.clear()
+
     def sweep(
         self,
         arm: int,
