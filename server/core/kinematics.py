@@ -146,6 +146,16 @@ class ArmKinematics:
         self._R_BW = self.X_WB[:3, :3].T.copy()
 
     # ----------------------------------------------------------------- forward
+    @property
+    def sphere_joints(self) -> npt.NDArray[np.int64]:
+        """Index of the joint (Pinocchio) carrying each link sphere (n,)."""
+        return self._sphere_joint
+
+    @property
+    def sphere_offsets(self) -> FloatArray:
+        """Each link sphere's centre in its joint's frame (n, 3), m."""
+        return self._sphere_local
+
     def within_limits(self, q: FloatArray, tol: float = 1e-9) -> bool:
         """True when every joint of ``q`` is inside its limits."""
         return bool(np.all(q >= self.q_lower - tol) and np.all(q <= self.q_upper + tol))

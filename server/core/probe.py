@@ -57,9 +57,9 @@ def lipschitz(cell: CellModel, arm: int) -> FloatArray:
     if kin.chain is None or parents != [0, *range(nq)]:
         return np.full((n, nq), np.inf)
     link = [float(np.linalg.norm(model.jointPlacements[j].translation)) for j in range(nq + 1)]
-    local = np.linalg.norm(kin._sphere_local, axis=1)
+    local = np.linalg.norm(kin.sphere_offsets, axis=1)
     L = np.zeros((n, nq))
-    for i, jt in enumerate(kin._sphere_joint.tolist()):
+    for i, jt in enumerate(kin.sphere_joints.tolist()):
         for j in range(1, jt + 1):  # joint j (1-based) moves sphere i when j <= its joint
             L[i, j - 1] = sum(link[j + 1 : jt + 1]) + float(local[i])
     return L
