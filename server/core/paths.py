@@ -101,6 +101,12 @@ class PathSweep:
         return self.elements[self.first_segment <= segment]
 
 
+def _chords(centres: FloatArray) -> FloatArray:
+    """Largest sphere-centre displacement (k-1,), m, between neighbouring samples (k, n, 3)."""
+    d = centres[1:] - centres[:-1]
+    return np.asarray(np.sqrt(np.einsum("kni,kni->kn", d, d).max(axis=1)), dtype=np.float64)
+
+
 def _inflated_radius(radius: float, chord: float) -> float:
     inflate = 0.5 * chord * 1.1 + SWEEP_MARGIN
     return radius + math.ceil(inflate * 1e4) / 1e4  # quantised to 0.1 mm: bounded stencil cache
@@ -130,7 +136,7 @@ def sweep_samples(
         elements = grid.occupied(centres[0], r0)
         first = last = np.zeros(elements.size, dtype=np.int64)
     else:
-        chord = np.max(np.linalg.norm(centres[1:] - centres[:-1], axis=-1), axis=1)  # (k-1,)
+        chord = _chords(centres)  # (k-1,)
         seg_r = np.array([_inflated_radius(r0, ch) for ch in chord.tolist()])
         elements, first, last = grid.occupied_segments(centres, seg_r)
     return PathSweep(model, q, s, tool, elements, first, last, length, chord, centres)
@@ -159,7 +165,7 @@ class _Refiner:
         kin = self.kin
         centres, tool, det = kin.path_geometry(q) if geometry is None else geometry
         for _ in range(MAX_SUBDIVISION):
-            chord = np.max(np.linalg.norm(centres[1:] - centres[:-1], axis=-1), axis=1)
+            chord = _chords(centres)
             jump = np.max(np.abs(q[1:] - q[:-1]), axis=1)
             split = np.flatnonzero((chord > MAX_SPHERE_STEP) | (jump > MAX_JOINT_STEP))
             if split.size == 0:
