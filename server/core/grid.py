@@ -29,6 +29,11 @@ BoolArray = npt.NDArray[np.bool_]
 SEGMENT_MASK_LIMIT = 1 << 23
 """Largest (element, segment) scratch mask (bytes) of :meth:`VoxelGrid.occupied_segments`;
 beyond it the pairs are sorted instead."""
+RUNS_MIN_STENCIL = 600
+"""From this many stencil offsets on (reach over voxel size above ~5: 12.5 mm voxels, or the UR
+arms' 90 mm spheres at 25 mm), sweeps mark z runs per column instead of testing every offset
+(measured: 25 mm HP3J, 341 offsets: 0.9 ms either way; 12.5 mm, 1357: 2.8 against ~7 ms;
+UR5 at 25 mm, 925: 5.1 against 18 ms)."""
 
 
 @dataclass(frozen=True)
@@ -79,6 +84,7 @@ class VoxelGrid:
         self._first_centre = self.lo + 0.5 * self.size
         self._last_centre = self.hi - 0.5 * self.size
         self._stencils: dict[float, Stencil] = {}
+        self._column_cache: dict[float, IntArray] = {}
         self._centres: FloatArray | None = None
 
     @property
@@ -310,21 +316,31 @@ class VoxelGrid:
         empty = np.empty(0, dtype=np.int64)
         r = np.asarray(segment_radius, dtype=np.float64)
         st = self.stencil(float(np.max(r)))
-        # layer j + 1 of the scratch mask holds segment j; layers 0 and k are padding that
-        # absorbs the (never selected) "segment before the first sample / after the last"
-        layers = np.repeat(np.arange(k, dtype=np.int64), n)
-        got = self._hits(centres.reshape(-1, 3), st, layers)
-        if got is None:
-            return empty, empty, empty
-        keep, idx, dist2, box = got
         lim = (r + self.r_wcms) / self.size
         lim2 = lim * lim
         before = np.repeat(np.concatenate([[-1.0], lim2]), n)  # segment j - 1 of sample j
         after = np.repeat(np.concatenate([lim2, [-1.0]]), n)  # segment j of sample j
-        if keep is not None:
-            before, after = before[keep], after[keep]
-        B = box.count
-        if B * (k + 1) > SEGMENT_MASK_LIMIT:  # long move, fine grid: sort instead
+        # layer j + 1 of the scratch mask holds segment j; layers 0 and k are padding that
+        # absorbs the (never selected) "segment before the first sample / after the last"
+        layers = np.repeat(np.arange(k, dtype=np.int64), n)
+        if len(st.offsets) >= RUNS_MIN_STENCIL:
+            masked = self._segment_runs(centres.reshape(-1, 3), st, layers, before, after, k + 1)
+        else:
+            masked = self._segment_stencil(centres.reshape(-1, 3), st, layers, before, after, k + 1)
+        if masked is not None:
+            S, box = masked
+            cols = np.flatnonzero(S.any(axis=0))
+            sub = S[:, cols]
+            first = np.argmax(sub, axis=0).astype(np.int64)
+            last = (segs - 1 - np.argmax(sub[::-1], axis=0)).astype(np.int64)
+        else:  # long move, fine grid: the pairs of the stencil, sorted
+            got = self._hits(centres.reshape(-1, 3), st, layers)
+            if got is None:
+                return empty, empty, empty
+            keep, idx, dist2, box = got
+            if keep is not None:
+                before, after = before[keep], after[keep]
+            B = box.count
             key = intsets.unique(
                 np.concatenate([idx[dist2 <= before[:, None]], idx[dist2 <= after[:, None]] + B])
             )
@@ -337,19 +353,121 @@ class VoxelGrid:
             at = np.flatnonzero(start)
             cols, first = loc[at], sg[at]
             last = sg[np.append(at[1:], loc.size) - 1]
-        else:
-            mask = np.zeros((k + 1) * B, dtype=np.bool_)
-            mask[idx[dist2 <= before[:, None]]] = True
-            mask[idx[dist2 <= after[:, None]] + B] = True
-            S = mask[B : (segs + 1) * B].reshape(segs, B)
-            cols = np.flatnonzero(S.any(axis=0))
-            sub = S[:, cols]
-            first = np.argmax(sub, axis=0).astype(np.int64)
-            last = (segs - 1 - np.argmax(sub[::-1], axis=0)).astype(np.int64)
+        if cols.size == 0:
+            return empty, empty, empty
         flat, inside = self._to_flat(cols, box)
         if inside is not None:
             return flat[inside], first[inside], last[inside]
         return flat, first, last
+
+    def _segment_stencil(
+        self,
+        c: FloatArray,
+        st: Stencil,
+        layers: IntArray,
+        before: FloatArray,
+        after: FloatArray,
+        n_layers: int,
+    ) -> tuple[BoolArray, _Box] | None:
+        """:meth:`_segment_runs` by testing every stencil element of every sphere (cheaper
+        for small stencils)."""
+        got = self._hits(c, st, layers)
+        if got is None:
+            return None
+        keep, idx, dist2, box = got
+        B = box.count
+        if B * n_layers > SEGMENT_MASK_LIMIT:
+            return None
+        if keep is not None:
+            before, after = before[keep], after[keep]
+        mask = np.zeros(n_layers * B, dtype=np.bool_)
+        mask[idx[dist2 <= before[:, None]]] = True
+        mask[idx[dist2 <= after[:, None]] + B] = True
+        return mask[B : (n_layers - 1) * B].reshape(n_layers - 2, B), box
+
+    def _segment_runs(
+        self,
+        c: FloatArray,
+        st: Stencil,
+        layers: IntArray,
+        before: FloatArray,
+        after: FloatArray,
+        n_layers: int,
+    ) -> tuple[BoolArray, _Box] | None:
+        """Segment-major occupancy mask of spheres, column by column of the local box.
+
+        For every sphere (``c`` (n, 3), W, m) and every (x, y) column of its stencil, the
+        elements within reach form one run along z, from the half chord of the reach's circle
+        in that column: the runs are marked as +1/-1 at their ends and summed along the flat
+        index (z fastest), so the cost grows with the stencil's columns, not its volume.
+        Sphere ``i`` marks layer ``layers[i]`` for squared reach (voxel units) ``before[i]`` and
+        layer ``layers[i] + 1`` for ``after[i]`` (negative: nothing).  Returns the mask of layers
+        1 .. ``n_layers - 2`` as (layers, box count) and the box, or None when the mask would
+        exceed SEGMENT_MASK_LIMIT (or nothing is in reach).
+        """
+        inv = 1.0 / self.size
+        gap = c - np.minimum(np.maximum(c, self._first_centre), self._last_centre)
+        near = np.einsum("ij,ij->i", gap, gap) <= (st.reach + 1e-9) ** 2
+        if not near.all():
+            if not near.any():
+                return None
+            c, layers, before, after = c[near], layers[near], before[near], after[near]
+        rel = (c - self.lo) * inv
+        fb = np.floor(rel)
+        base = fb.astype(np.int64)
+        d = rel - fb
+        s = st.span
+        bmin = base.min(axis=0).tolist()
+        bmax = base.max(axis=0).tolist()
+        box = _Box(
+            (bmin[0] - s, bmin[1] - s, bmin[2] - s),
+            (
+                bmax[0] - bmin[0] + 2 * s + 1,
+                bmax[1] - bmin[1] + 2 * s + 1,
+                bmax[2] - bmin[2] + 2 * s + 1,
+            ),
+        )
+        B = box.count
+        if B * n_layers > SEGMENT_MASK_LIMIT:
+            return None
+        cols = self._columns(st)  # (m, 2) column offsets
+        dx = cols[None, :, 0] + 0.5 - d[:, 0, None]
+        dy = cols[None, :, 1] + 0.5 - d[:, 1, None]
+        q = dx * dx + dy * dy  # (n, m)
+        ey, ez = box.ext[1], box.ext[2]
+        # local flat index of (column, oz = 0) per sphere and column
+        col0 = (
+            (base[:, 0, None] + cols[None, :, 0] - box.lo[0]) * ey
+            + (base[:, 1, None] + cols[None, :, 1] - box.lo[1])
+        ) * ez + (base[:, 2, None] - box.lo[2])
+        dz = d[:, 2, None] - 0.5
+        starts: list[IntArray] = []
+        ends: list[IntArray] = []
+        for lim2, shift in ((before, 0), (after, 1)):
+            h2 = lim2[:, None] - q
+            ok = h2 >= 0.0
+            h = np.sqrt(np.where(ok, h2, 0.0))
+            lo_z = np.ceil(dz - h).astype(np.int64)  # |oz + 0.5 - d_z| <= h
+            hi_z = np.floor(dz + h).astype(np.int64)
+            ok &= lo_z <= hi_z
+            off = col0 + ((layers + shift) * B)[:, None]
+            starts.append((off + lo_z)[ok])
+            ends.append((off + hi_z)[ok] + 1)
+        size = n_layers * B + 1
+        marks = np.bincount(np.concatenate(starts), minlength=size)
+        marks -= np.bincount(np.concatenate(ends), minlength=size)
+        mask = np.cumsum(marks[: (n_layers - 1) * B]) > 0
+        return mask[B:].reshape(n_layers - 2, B), box
+
+    def _columns(self, st: Stencil) -> IntArray:
+        """The distinct (x, y) offsets (m, 2) of a stencil's offsets (cached on the grid)."""
+        key = st.reach
+        got = self._column_cache.get(key)
+        if got is None:
+            got = np.unique(st.offsets[:, :2], axis=0).astype(np.int64)
+            if len(self._column_cache) < 64:
+                self._column_cache[key] = got
+        return got
 
     def mask(self, indices: IntArray) -> BoolArray:
         """Boolean mask (count,) from flat indices."""

@@ -131,19 +131,21 @@ def _segments_reference(
     return elements, first, last
 
 
-@pytest.mark.parametrize("mask_limit", [1 << 23, 0])
+@pytest.mark.parametrize(("mask_limit", "runs_from"), [(1 << 23, 10**9), (1 << 23, 0), (0, 10**9)])
 @given(st.data())
 @settings(max_examples=60, deadline=None)
-def test_occupied_segments_equals_labelled(mask_limit: int, data: st.DataObject) -> None:
-    """Per element the first and last segment, by the scratch mask and by sorting."""
+def test_occupied_segments_equals_labelled(
+    mask_limit: int, runs_from: int, data: st.DataObject
+) -> None:
+    """Per element the first and last segment: stencil mask, z runs, and sorting."""
     import server.core.grid as grid_module
 
-    saved = grid_module.SEGMENT_MASK_LIMIT
-    grid_module.SEGMENT_MASK_LIMIT = mask_limit
+    saved = grid_module.SEGMENT_MASK_LIMIT, grid_module.RUNS_MIN_STENCIL
+    grid_module.SEGMENT_MASK_LIMIT, grid_module.RUNS_MIN_STENCIL = mask_limit, runs_from
     try:
         _check_segments(data)
     finally:
-        grid_module.SEGMENT_MASK_LIMIT = saved
+        grid_module.SEGMENT_MASK_LIMIT, grid_module.RUNS_MIN_STENCIL = saved
 
 
 def _check_segments(data: st.DataObject) -> None:
