@@ -29,6 +29,9 @@ BoolArray = npt.NDArray[np.bool_]
 SEGMENT_MASK_LIMIT = 1 << 23
 """Largest (element, segment) scratch mask (bytes) of :meth:`VoxelGrid.occupied_segments`;
 beyond it the pairs are sorted instead."""
+RUNS_MASK_LIMIT = 1 << 21
+"""Largest (element, segment) mask of the z-run method: its run ends are counted in int64
+arrays (8 bytes per entry, three of them); beyond it the stencil mask is used."""
 RUNS_MIN_STENCIL = 600
 """From this many stencil offsets on (reach over voxel size above ~5: 12.5 mm voxels, or the UR
 arms' 90 mm spheres at 25 mm), sweeps mark z runs per column instead of testing every offset
@@ -323,9 +326,10 @@ class VoxelGrid:
         # layer j + 1 of the scratch mask holds segment j; layers 0 and k are padding that
         # absorbs the (never selected) "segment before the first sample / after the last"
         layers = np.repeat(np.arange(k, dtype=np.int64), n)
+        masked = None
         if len(st.offsets) >= RUNS_MIN_STENCIL:
             masked = self._segment_runs(centres.reshape(-1, 3), st, layers, before, after, k + 1)
-        else:
+        if masked is None:
             masked = self._segment_stencil(centres.reshape(-1, 3), st, layers, before, after, k + 1)
         if masked is not None:
             S, box = masked
@@ -403,7 +407,7 @@ class VoxelGrid:
         Sphere ``i`` marks layer ``layers[i]`` for squared reach (voxel units) ``before[i]`` and
         layer ``layers[i] + 1`` for ``after[i]`` (negative: nothing).  Returns the mask of layers
         1 .. ``n_layers - 2`` as (layers, box count) and the box, or None when the mask would
-        exceed SEGMENT_MASK_LIMIT (or nothing is in reach).
+        exceed RUNS_MASK_LIMIT (or nothing is in reach).
         """
         inv = 1.0 / self.size
         gap = c - np.minimum(np.maximum(c, self._first_centre), self._last_centre)
@@ -428,7 +432,7 @@ class VoxelGrid:
             ),
         )
         B = box.count
-        if B * n_layers > SEGMENT_MASK_LIMIT:
+        if B * n_layers > RUNS_MASK_LIMIT:
             return None
         cols = self._columns(st)  # (m, 2) column offsets
         dx = cols[None, :, 0] + 0.5 - d[:, 0, None]
