@@ -34,6 +34,7 @@ from robots.cell import CellConfig, CellFileError, load_cell
 from robots.frames import tool_pose_mm_deg
 from server.cli.bench_cmd import DEFAULT_CELL
 from server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
+from sim_backend.controller import PathDeviation
 from sim_backend.mli_server import SimServer, solve_start_q
 
 FloatArray = npt.NDArray[np.float64]
@@ -64,6 +65,27 @@ def _parse_ports(items: list[str]) -> dict[str, int]:
             raise ValueError(f"--port takes ARM=PORT (0-65535), got {item!r}")
         ports[arm] = int(port)
     return ports
+
+
+def parse_off_path(items: list[str]) -> dict[str, PathDeviation]:
+    """``--off-path ARM=joint`` (joint interpolation of tool-pose moves) or
+    ``ARM=offset:DX,DY,DZ`` (every tool-pose target missed by that vector, mm in W) ->
+    per-arm :class:`PathDeviation` (ValueError if malformed)."""
+    out: dict[str, PathDeviation] = {}
+    for item in items:
+        arm, sep, kind = item.partition("=")
+        if not sep or not arm:
+            raise ValueError(f"--off-path takes ARM=joint or ARM=offset:DX,DY,DZ, got {item!r}")
+        if kind == "joint":
+            out[arm] = PathDeviation(joint_interpolation=True)
+            continue
+        name, _, values = kind.partition(":")
+        parts = values.split(",")
+        if name != "offset" or len(parts) != 3:
+            raise ValueError(f"--off-path takes ARM=joint or ARM=offset:DX,DY,DZ, got {item!r}")
+        dx, dy, dz = (float(v) / 1000.0 for v in parts)
+        out[arm] = PathDeviation(tool_offset_m=(dx, dy, dz))
+    return out
 
 
 def _run_loop(main: Coroutine[Any, Any, int], loop_name: str) -> int:
@@ -126,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
             ports=_parse_ports(args.port),
             q_start=q_start,
             host=args.host,
+            deviations=parse_off_path(args.off_path),
         )
     except ValueError as err:
         print(f"cospace sim: {err}", file=sys.stderr)
@@ -208,6 +231,14 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         default=[],
         metavar="ARM=PORT",
         help="listen port of one arm (repeatable; 0 = any free port; default: the cell's)",
+    )
+    p.add_argument(
+        "--off-path",
+        action="append",
+        default=[],
+        metavar="ARM=joint|ARM=offset:DX,DY,DZ",
+        help="fault injection: ARM's controller leaves the modelled path (joint interpolation "
+        "of tool-pose moves, or a constant tool-pose error in mm); repeatable",
     )
     p.add_argument("--loop", choices=("auto", "asyncio", "uvloop"), default="auto")
     p.add_argument("--log-level", default="info", help="debug, info, warning (default info)")

@@ -10,6 +10,8 @@ from pathlib import Path
 import pytest
 
 from server.cli import build_parser, main
+from server.cli.sim_cmd import parse_off_path
+from sim_backend.controller import PathDeviation
 
 REPO = Path(__file__).resolve().parents[2]
 PAPER_CELL = REPO / "deploy" / "cells" / "paper.toml"
@@ -115,3 +117,12 @@ def test_bench_kinematics_table(capsys: pytest.CaptureFixture[str]) -> None:
 def test_bench_bad_cell(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "kinematics", "--cell", str(tmp_path / "none.toml")]) == 2
     assert "no such cell file" in capsys.readouterr().err
+
+
+def test_off_path_option_of_cospace_sim() -> None:
+    got = parse_off_path(["arm1=joint", "arm2=offset:30,0,-10"])
+    assert got["arm1"] == PathDeviation(joint_interpolation=True)
+    assert got["arm2"].tool_offset_m == pytest.approx((0.03, 0.0, -0.01))
+    for bad in ("arm1", "arm1=sideways", "arm1=offset:1,2", "=joint"):
+        with pytest.raises(ValueError):
+            parse_off_path([bad])
