@@ -177,6 +177,8 @@ class DaemonState:
         data = encode(ev)
         targets = [to] if to is not None else list(d.sessions)
         for s in targets:
+            if s.role is None:
+                continue  # has not said hello
             if s.role == "observer" and s.arm not in (None, arm):
                 continue
             if s.role == "application" and s.arm != arm:
