@@ -12,7 +12,13 @@ import numpy as np
 import numpy.typing as npt
 
 from protocol import messages as m
-from protocol.codes import STATE_ALARMED, STATE_BUFFER_FULL, STATE_MOVING, STATE_SERVO_ON
+from protocol.codes import (
+    STATE_ALARMED,
+    STATE_BUFFER_FULL,
+    STATE_MOVING,
+    STATE_RECOVERING,
+    STATE_SERVO_ON,
+)
 from protocol.convert import carpos_to_X
 from robots.frames import tool_pose_to_mm_deg
 
@@ -21,6 +27,7 @@ _STATE_BITS = (
     (STATE_MOVING, "moving"),
     (STATE_ALARMED, "alarm"),
     (STATE_BUFFER_FULL, "queue full"),
+    (STATE_RECOVERING, "recovering"),
 )
 
 
@@ -46,6 +53,21 @@ def state_bits(state: int) -> str:
     if not state & STATE_SERVO_ON:
         words.insert(0, "servo off")
     return ", ".join(words) + f" (0x{state:02x})"
+
+
+def format_status(st: m.PlannerStatus) -> list[str]:
+    """``getStatus`` as lines for people: the daemon's state, each arm, recovered commands."""
+    lines = [f"planner    {st.state}" + (f": {st.reason}" if st.reason else "")]
+    for a in st.arms:
+        known = "position known" if a.positionKnown else "position unknown"
+        link = "linked" if a.connected else "not linked"
+        faults = ", ".join(a.faults) or "no fault"
+        lines.append(f"{a.arm:<10} {a.state}, {a.queued} queued, {known}, {link}, {faults}")
+    for r in st.recovered:
+        what = "in flight" if r.inFlight else "queued"
+        told = "reported" if r.reported else "not reported yet"
+        lines.append(f"recovered  {r.arm} cmd {r.cmd} ({r.op}, {what}): daemon_restarted, {told}")
+    return lines
 
 
 def format_event(ev: m.EventBase) -> str:

@@ -49,7 +49,14 @@ from clients.client import (
     EventStream,
     connect,
 )
-from clients.format import deg, format_event, format_matrix_mm, pose_mm_deg, state_bits
+from clients.format import (
+    deg,
+    format_event,
+    format_matrix_mm,
+    format_status,
+    pose_mm_deg,
+    state_bits,
+)
 from protocol import messages as m
 from robots.cell import CellFileError, load_cell
 
@@ -293,6 +300,15 @@ async def act_state(args: argparse.Namespace, s: Settings) -> int:
         await show("manip", info)
         await show("alarms", alarms)
     return EXIT_OK if worked else EXIT_REFUSED
+
+
+async def act_status(args: argparse.Namespace, s: Settings) -> int:
+    """``status``: the planner daemon's state (starting / recovering / running / stopping),
+    every arm, and commands of an earlier run reported as ``daemon_restarted``."""
+    async with s.observer() as c:
+        for line in format_status(await c.getStatus()):
+            print(line)
+    return EXIT_OK
 
 
 async def act_watch(args: argparse.Namespace, s: Settings) -> int:
@@ -549,6 +565,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
     a = sub.add_parser("state", help="state, joints (deg), tool pose (mm, deg) of --arm")
     a.set_defaults(client_func=act_state)
+
+    a = sub.add_parser(
+        "status", help="the planner's state (recovering after a restart?), arms, recovered"
+    )
+    a.set_defaults(client_func=act_status)
 
     a = sub.add_parser("watch", help="print events as an observer (all arms without --arm)")
     a.add_argument("--count", type=int, default=None, help="stop after N events")

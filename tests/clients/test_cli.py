@@ -198,3 +198,31 @@ async def test_no_server_and_missing_arm(capsys: pytest.CaptureFixture[str]) -> 
     assert await amain(args) == EXIT_CONNECTION
     assert await amain(["--port", str(port), "grip", "open"]) == EXIT_BAD_INPUT
     assert "needs --arm" in capsys.readouterr().err
+
+
+def test_status_lines_say_recovering() -> None:
+    from clients.format import format_status, state_bits
+
+    st = m.PlannerStatus(
+        state="recovering",
+        reason="waiting for the position of arm1",
+        since=0.0,
+        arms=(
+            m.ArmStatus(
+                arm="arm1",
+                positionKnown=False,
+                connected=True,
+                state="IDLE",
+                queued=1,
+                faults=("recovering",),
+            ),
+        ),
+        recovered=(
+            m.RecoveredCommand(arm="arm1", cmd=7, op="dwell", inFlight=True, reported=False),
+        ),
+    )
+    lines = format_status(st)
+    assert lines[0] == "planner    recovering: waiting for the position of arm1"
+    assert "position unknown" in lines[1] and "recovering" in lines[1]
+    assert "cmd 7" in lines[2] and "in flight" in lines[2] and "not reported yet" in lines[2]
+    assert "recovering" in state_bits(0x11)
