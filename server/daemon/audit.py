@@ -16,6 +16,11 @@ command              ``op``, ``id`` (wire id), ``cmd`` (planner id), ``rc``, ``c
 rejection            ``op``, ``id``, ``rc``, ``code``, ``reason`` (refused before reaching
                      the planner: not owner, no hello yet, not implemented)
 fault                ``code``, ``reason``, ``active``, ``source`` (``planner``/``controller``)
+release              ``cmd`` (planner id of the application command), ``controller_cmd``
+recovery_started     ``recovered``, ``in_flight``, ``previous_clean`` (after an unclean stop)
+position_read_back   ``q`` (rad), ``elements`` (reservation rebuilt from it)
+recovery_complete    ``state_was`` (``starting``/``recovering``), ``took_s`` (planner s)
+recovered_reported   ``cmd``, ``wire``, ``in_flight`` (a ``daemon_restarted`` failure sent)
 session_closed       (none)
 ==================== ======================================================================
 
