@@ -112,7 +112,9 @@ async def test_a_clean_start_is_starting_not_recovering(
 
 def test_daemon_sigkill_mid_motion_and_restart(tmp_path: Path) -> None:
     """Real processes: sim and daemon as subprocesses, the daemon SIGKILLed mid-motion."""
-    run = asyncio.run(sigkill_run(PAPER_CELL, tmp_path, speed=1.0))
+    # at half speed arm1 still moves for ~7 s after the kill: the new daemon, even if slow to
+    # start on a busy machine, finds it moving and must be seen recovering
+    run = asyncio.run(sigkill_run(PAPER_CELL, tmp_path, speed=0.5))
     detail: dict[str, Any] = {"problems": run.problems, "notes": run.notes}
     assert run.problems == [], detail
     assert run.collisions == 0, detail
