@@ -22,6 +22,7 @@ import numpy.typing as npt
 from robots.cell import CellConfig, box_m
 from robots.description import load_robot
 from robots.frames import MM
+from server.core import intsets
 from server.core.grid import VoxelGrid
 from server.core.kinematics import ArmKinematics
 from server.core.paths import PathError, PathSweep, sweep_joint, sweep_linear, sweep_rest
@@ -125,6 +126,7 @@ class CellModel:
         self.cws_lo, self.cws_hi = (grid.lo, grid.hi)
         self.common_count = int(np.count_nonzero(self.common_mask))
         self._occ_cache: dict[tuple[int, bytes], IntArray] = {}
+        self._fixed: dict[int, IntArray] = {}
         self._sweep_cache: OrderedDict[tuple[int, float, bytes, bytes, bytes, bool], PathSweep] = (
             OrderedDict()
         )
@@ -287,7 +289,50 @@ class CellModel:
                 X_target = a.kin.fk(q_target)
             sw = sweep_linear(a.kin, self.grid, q_start, X_target, q_target=q_target)
         self.check_sweep(arm, sw)
-        return self._common_part(sw)
+        common = self._common_part(sw)
+        self.check_clear_of_fixed(arm, common)
+        return common
+
+    def fixed_occupancy(self, arm: int) -> IntArray:
+        """Common elements arm ``arm`` occupies in *every* configuration (read-only, sorted).
+
+        The elements of the link spheres no joint moves (the base, and spheres on the first
+        joint's axis): found as the spheres whose centres (W) agree over the home pose, the
+        zero pose and random configurations within the limits.  Cached per arm.
+        """
+        hit = self._fixed.get(arm)
+        if hit is not None:
+            return hit
+        kin = self.arms[arm].kin
+        rng = np.random.default_rng(7)
+        lo = np.maximum(kin.q_lower, -np.pi)
+        hi = np.minimum(kin.q_upper, np.pi)
+        qs = [self.arms[arm].home_q, np.clip(np.zeros(kin.nq), lo, hi)]
+        qs += [rng.uniform(lo, hi) for _ in range(12)]
+        centres = np.stack([np.asarray(kin.sphere_centres(q), dtype=np.float64) for q in qs])
+        still = np.all(np.abs(centres - centres[0]) < 1e-9, axis=(0, 2))
+        if np.any(still):
+            occ = self.common_only(self.grid.occupied(centres[0][still], kin.lms.radius))
+        else:
+            occ = np.empty(0, dtype=np.int64)
+        occ.setflags(write=False)
+        self._fixed[arm] = occ
+        return occ
+
+    def check_clear_of_fixed(self, arm: int, sweep: PathSweep) -> None:
+        """Raise :class:`OutOfWorkspace` if ``sweep`` needs elements another arm can never free.
+
+        Such a motion could never be released: no step-aside moves another arm's base.
+        """
+        for other in self.arms:
+            if other.index == arm:
+                continue
+            fixed = self.fixed_occupancy(other.index)
+            if fixed.size and intsets.intersects(sweep.elements, fixed):
+                raise OutOfWorkspace(
+                    f"the path needs elements {other.name}'s base always occupies "
+                    "(no step-aside can free them)"
+                )
 
     def _common_part(self, sw: PathSweep) -> PathSweep:
         """``sw`` restricted to common elements (a derived workspace's grid holds more)."""
