@@ -53,7 +53,11 @@ async def test_recovery_holds_until_every_arm_is_read_back_standing(
     obs1 = await rig.observer("arm1")
     await rec.wait_for(is_event("fault", "arm1", code="recovering", active=True))
     status = await obs1.getStatus()
-    assert status.state == "recovering" and "without a clean shutdown" in status.reason
+    assert status.state == "recovering"
+    # the reason moves on from the cause to what is awaited once the first read-back is tried
+    assert "without a clean shutdown" in status.reason or status.reason.startswith(
+        "waiting for the position of"
+    )
     arms = {a.arm: a for a in status.arms}
     assert not arms["arm1"].positionKnown and "recovering" in arms["arm1"].faults
     assert [(r.arm, r.cmd, r.inFlight, r.reported) for r in status.recovered] == [
