@@ -33,7 +33,8 @@ def run(args: argparse.Namespace) -> int:
     method = "none" if args.no_avoidance else args.method
 
     def progress(i: int, rep: VerifyReport) -> None:
-        if not args.json and (i % max(1, args.scenarios // 20) == 0 or i == args.scenarios):
+        # on stderr in both modes: a long run shows how far it got even if it is stopped
+        if i % max(1, args.scenarios // 20) == 0 or i == args.scenarios:
             print(
                 f"  {i}/{args.scenarios} scenarios, {rep.collisions} collisions, "
                 f"{rep.invariant_violations} invariant violations, {rep.stalls} stalls",
@@ -62,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {k:22} {out[k]}")
         if rep.first_failure:
             print(f"  first failure: {rep.first_failure}")
+            print(f"  failing seeds: {out['failure_seeds']}")
             print(
                 f"  replay: cospace verify random --cell {args.cell} --scenarios 1 "
                 f"--seed {rep.first_failure_seed} --method {method}"

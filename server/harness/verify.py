@@ -34,6 +34,8 @@ FloatArray = npt.NDArray[np.float64]
 
 COMMON_BIAS = 0.6
 """Share of PTP targets drawn inside the common workspace."""
+MAX_LISTED = 100
+"""Failing scenario seeds listed in the report (the count is always complete)."""
 MAX_TRIES = 400
 """Random draws allowed to find one valid target."""
 
@@ -73,6 +75,7 @@ class VerifyReport:
             "min_clearance_mm": _mm(self.min_clearance_m),
             "first_failure_seed": self.first_failure_seed,
             "first_failure": self.first_failure,
+            "failure_seeds": [f["seed"] for f in self.failures[:MAX_LISTED]],
             "wall_s": round(self.wall_s, 2),
             "sim_s": round(self.sim_s, 1),
         }

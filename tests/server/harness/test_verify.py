@@ -48,7 +48,10 @@ def test_other_cells_never_collide(cell_name: str) -> None:
 
 def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
     code = main(["verify", "random", "--scenarios", "2", "--seed", "3", "--json"])
-    out = json.loads(capsys.readouterr().out)
+    captured = capsys.readouterr()
+    out = json.loads(captured.out)
+    assert "2/2 scenarios" in captured.err  # progress on stderr, JSON alone on stdout
+    assert out["failure_seeds"] == []
     for key in (
         "scenarios",
         "commands",
