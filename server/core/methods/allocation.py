@@ -11,9 +11,7 @@ Deadlock (§5): (1) arms that WAIT on each other in a cycle of the wait-for grap
 WAITing arm blocked by an IDLE arm (no command to run, so it would never free anything).  One
 arm steps aside along +-x, +-y or +-z of W, choosing the direction and distance that frees the
 needed elements soonest (shortest expected motion time), whose own path is free and stays in its
-workspace.  When no axis step frees every needed element (thick link spheres, an arm parked deep
-in the shared area), the arm's home pose (``home_q_deg`` of the cell file) is a candidate too.
-It does not go back afterwards: its next motion is re-planned from where it stands.
+workspace.  It does not go back afterwards: its next motion is re-planned from where it stands.
 
 Which arm steps aside:
 - case (2): the IDLE arm (the paper: the waiting arm has not completed its motion, so it has
@@ -59,7 +57,7 @@ STEP_DISTANCES = tuple(0.025 * k for k in range(1, 17))
 """Candidate step-aside distances (m): 25 mm to 400 mm in element-sized steps."""
 PLAN_CACHE = 64
 """Step-aside plans remembered (per unchanged cell state; see ``plan_step_aside``)."""
-MAX_STEP_ASIDES = 12
+MAX_STEP_ASIDES = 6
 """Step-asides made for the same waiting commands before the deadlock is reported as
 unresolved (the waiting arms say so) instead of moving the other arm again and again."""
 
@@ -209,10 +207,6 @@ class Allocation(Method):
         """
         return self._cached(("waiters", arm, tuple(waiters)), arm, self.waiters_need, waiters)
 
-    def plan_clearance(self, arm: int, elements: IntArray, tag: object) -> StepAside | None:
-        """The step-aside of ``arm`` that frees the most of ``elements`` soonest, or None."""
-        return self._cached(("clear", arm, tag), arm, lambda _w: elements, [])
-
     def _cached(
         self,
         tag: tuple[object, ...],
@@ -229,21 +223,8 @@ class Allocation(Method):
         self._plans[key] = plan
         return plan
 
-    def home_way(self, arm: int) -> IntArray | None:
-        """Elements of ``arm``'s joint-space way to its home pose (None: no such way)."""
-        p = self.planner
-        rec = p.arms[arm]
-        if rec.q is None:
-            return None
-        try:
-            return p.cell.sweep(
-                arm, rec.q, q_target=p.cell.arms[arm].home_q, joint_line=True
-            ).elements
-        except PathError:
-            return None
-
     def _plan_step_aside(self, arm: int, need_all: IntArray) -> StepAside | None:
-        """The step-aside of ``arm`` leaving the fewest of ``need_all`` blocked, soonest."""
+        """The step-aside of ``arm`` that frees the most of what it holds of ``need_all``."""
         p = self.planner
         rec = p.arms[arm]
         if rec.q is None:
@@ -269,30 +250,17 @@ class Allocation(Method):
                 if cell.ews_violation(arm, kin.sphere_centres(res.q)) is not None:
                     break
                 rest = cell.occupancy(arm, res.q)
-                left = int(intsets.intersect(rest, need_all).size)
+                left = int(intsets.intersect(rest, needed).size)
                 dur = move_duration(dist, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
                 candidates.append((left, dur, float(di), X, res.q))
                 if left == 0:
                     break
-        if not any(c[0] == 0 for c in candidates):
-            # No axis step frees everything (thick links, an arm parked deep in the shared
-            # area): the arm's home pose, out of the shared area in a sane cell, is a candidate,
-            # reached along a joint-space line.
-            home = cell.arms[arm].home_q
-            rest = cell.occupancy(arm, home)
-            left = int(intsets.intersect(rest, need_all).size)
-            dist = float(np.linalg.norm(kin.fk(home)[:3, 3] - X0[:3, 3]))
-            if dist > 1e-3 and cell.ews_violation(arm, kin.sphere_centres(home)) is None:
-                dur = move_duration(dist, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
-                candidates.append((left, dur, float(len(STEP_DIRECTIONS)), kin.fk(home), home))
         candidates.sort(key=lambda c: (c[0], c[1], c[2]))
-        for left, dur, kind, _X, q_t in candidates:
+        for left, dur, _kind, _X, q_t in candidates:
             if left >= needed.size:
-                break  # blocks as much of the waiters' paths as now: pointless
+                break  # frees nothing: pointless
             try:
-                # home is reached in joint space (sent as joint angles): a straight tool line
-                # from deep in the shared area back to the rest pose often has no IK solution
-                sw = cell.sweep(arm, rec.q, q_target=q_t, joint_line=kind == len(STEP_DIRECTIONS))
+                sw = cell.sweep(arm, rec.q, q_target=q_t)
             except PathError:
                 continue
             if not p.table.is_free_for(arm, sw.elements):
@@ -326,11 +294,7 @@ class Allocation(Method):
             if plan is not None and not p.table.is_free_for(arm, plan.sweep.elements):
                 self._plans.clear()  # a remembered plan no longer fits: plan afresh
                 plan = self.plan_step_aside(arm, waiters)
-        if plan is None and rec.state == "IDLE" and self._step_count.get(key, 0) < MAX_STEP_ASIDES:
-            plan, arm = self._clear_way_home(arm, waiters)
-            rec = p.arms[arm]
         if plan is None:
-            rec = p.arms[found[0]]
             if key not in self._unresolved:
                 self._unresolved.add(key)
                 why = (
@@ -354,22 +318,6 @@ class Allocation(Method):
             rec.head_wp_used = True  # from the new place it goes straight to its target
         p._release(rec, plan.move, for_cmd, plan.sweep, out, now)
         return True
-
-    def _clear_way_home(self, idle: int, waiters: list[int]) -> tuple[StepAside | None, int]:
-        """Case (2) with no step-aside for the idle arm: a waiter stands on the idle arm's way
-        home, so that waiter backs off first (it has to wait anyway); ``(plan, its arm)``."""
-        p = self.planner
-        way = self.home_way(idle)
-        if way is None:
-            return None, idle
-        for w in waiters:
-            held = intsets.intersect(p.table.of(w), way)
-            if held.size == 0:
-                continue
-            plan = self.plan_clearance(w, way, ("home", idle))
-            if plan is not None:
-                return plan, w
-        return None, idle
 
 
 def _find_cycle(graph: dict[int, tuple[int, ...]]) -> list[int] | None:

@@ -395,35 +395,3 @@ def test_an_unresolvable_deadlock_is_planned_once_not_every_tick(  # type: ignor
         e for e in ic.notices("arm1") if isinstance(e, Waiting) and "unresolved" in e.reason
     ]
     assert len(unresolved) == 1
-
-
-def test_a_step_aside_lands_clear_of_the_waiters_whole_path(paper_cell) -> None:  # type: ignore[no-untyped-def]
-    """A step-aside is judged by what its end pose still blocks of the waiting motions' whole
-    sweeps, not only of the elements blocked now (else it can park on another part of the path
-    and the next step-aside goes back: an endless shuffle)."""
-    method = Allocation()
-    seen: list[tuple[int, int, bool]] = []
-    plan_once = method._plan_step_aside
-
-    def spy(arm, path):  # type: ignore[no-untyped-def]
-        blocked_now = np.intersect1d(p.table.of(arm), path).size
-        plan = plan_once(arm, path)
-        if plan is not None:
-            after = np.intersect1d(paper_cell.occupancy(arm, plan.sweep.q[-1]), path).size
-            seen.append((blocked_now, after, plan.frees_all))
-        return plan
-
-    method._plan_step_aside = spy  # type: ignore[method-assign]
-    p = Planner(paper_cell, method)
-    q = {"arm1": q_at(paper_cell, "arm1", C11), "arm2": q_at(paper_cell, "arm2", C21)}
-    ic = IdealCell(paper_cell, p, q)
-    ic.start()
-    ic.submit("arm2", move("b", C22))
-    ic.run(t_max=20.0)
-    ic.submit("arm1", move("a", C12))
-    ic.run(t_max=60.0)
-    assert "a" in ic.completed["arm1"]
-    assert seen, "the scenario must need a step-aside"
-    for blocked_now, after, frees_all in seen:
-        assert after < blocked_now
-        assert frees_all == (after == 0)
