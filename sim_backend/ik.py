@@ -14,9 +14,7 @@ Units: m, rad.
 
 from __future__ import annotations
 
-import importlib
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -24,31 +22,13 @@ import numpy as np
 import numpy.typing as npt
 
 from robots.description import TOOL_FRAME, RobotDescription
+from robots.linalg import raw_solve
 from sim_backend.trajectory import rotation_log
 
 FloatArray = npt.NDArray[np.float64]
 
 
-def _raw_solve() -> Callable[[FloatArray, FloatArray], FloatArray]:
-    """``A^-1 b`` for one square, well-conditioned system through the gufunc behind
-    ``np.linalg.solve`` (private but present in NumPy 1.x and 2.x): ~1 µs instead of ~10 µs of
-    argument checks.  Falls back to ``np.linalg.solve``."""
-    try:
-        solve1 = importlib.import_module("numpy.linalg._umath_linalg").solve1
-    except (ImportError, AttributeError):  # pragma: no cover - other NumPy builds
-
-        def fallback(a: FloatArray, b: FloatArray) -> FloatArray:
-            return np.asarray(np.linalg.solve(a, b), dtype=np.float64)
-
-        return fallback
-
-    def solve(a: FloatArray, b: FloatArray) -> FloatArray:
-        return np.asarray(solve1(a, b, signature="dd->d"), dtype=np.float64)
-
-    return solve
-
-
-_solve = _raw_solve()
+_solve = raw_solve()
 
 POSITION_TOLERANCE = 1e-6
 """IK converged when the tool position error is below this (m); far below the 0.5 mm a path

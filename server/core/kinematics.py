@@ -21,6 +21,7 @@ import numpy.typing as npt
 import pinocchio as pin
 
 from robots.description import TOOL_FRAME, LinkSphereModel, RobotDescription
+from robots.linalg import raw_solve
 from server.core.analytic_ik import SphericalWristIk
 from server.core.chain import SerialChain
 
@@ -42,30 +43,7 @@ def _raw_det() -> Callable[[FloatArray], float]:
     return det
 
 
-def _raw_solve() -> Callable[[FloatArray, FloatArray], FloatArray]:
-    """``x = A^-1 b`` for one square system, without ``np.linalg.solve``'s per-call overhead.
-
-    Uses the gufunc behind ``np.linalg.solve`` (private, present in NumPy 1.x and 2.x) when it
-    exists; else ``np.linalg.solve`` itself.  Only for well-conditioned systems (the damped
-    normal equations of the IK): the raw gufunc does not raise on a singular matrix.
-    """
-    try:
-        umath_linalg = importlib.import_module("numpy.linalg._umath_linalg")
-        solve1 = umath_linalg.solve1
-    except (ImportError, AttributeError):  # pragma: no cover - other NumPy builds
-
-        def fallback(a: FloatArray, b: FloatArray) -> FloatArray:
-            return np.asarray(np.linalg.solve(a, b), dtype=np.float64)
-
-        return fallback
-
-    def solve(a: FloatArray, b: FloatArray) -> FloatArray:
-        return np.asarray(solve1(a, b, signature="dd->d"), dtype=np.float64)
-
-    return solve
-
-
-_solve = _raw_solve()
+_solve = raw_solve()
 _det = _raw_det()
 
 IK_POSITION_TOL = 1e-5

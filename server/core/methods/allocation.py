@@ -24,7 +24,6 @@ Which arm steps aside:
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -205,21 +204,12 @@ class Allocation(Method):
         Plans are remembered for an unchanged cell (same positions, motions, heads and
         holdings), so a deadlock that nothing can resolve costs one search, not one per tick.
         """
-        return self._cached(("waiters", arm, tuple(waiters)), arm, self.waiters_need, waiters)
-
-    def _cached(
-        self,
-        tag: tuple[object, ...],
-        arm: int,
-        need_of: Callable[[list[int]], IntArray],
-        waiters: list[int],
-    ) -> StepAside | None:
-        key = (tag, self._snapshot())
+        key = (arm, tuple(waiters), self._snapshot())
         if key in self._plans:
             return self._plans[key]
         if len(self._plans) >= PLAN_CACHE:
             self._plans.clear()
-        plan = self._plan_step_aside(arm, need_of(waiters))
+        plan = self._plan_step_aside(arm, self.waiters_need(waiters))
         self._plans[key] = plan
         return plan
 
