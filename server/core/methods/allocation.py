@@ -86,6 +86,8 @@ class StepAside:
     sweep: PathSweep
     duration: float
     frees_all: bool
+    left: int = 0
+    """Elements the waiters need that the arm still occupies where the step-aside ends."""
 
 
 class Allocation(Method):
@@ -198,36 +200,57 @@ class Allocation(Method):
             for r in p.arms
         )
 
-    def plan_step_aside(self, arm: int, waiters: list[int]) -> StepAside | None:
+    def plan_step_aside(
+        self, arm: int, waiters: list[int], *, retreat: bool = False
+    ) -> StepAside | None:
         """The step-aside of ``arm`` that frees what ``waiters`` need soonest, or None.
 
+        ``retreat``: ``arm`` cannot step aside (its ways out are held by the waiters): plan
+        instead a waiter's step back toward its home that clears one of ``arm``'s ways home
+        (the returned plan's ``arm`` is then that waiter).
         Plans are remembered for an unchanged cell (same positions, motions, heads and
         holdings), so a deadlock that nothing can resolve costs one search, not one per tick.
         """
-        key = (arm, tuple(waiters), self._snapshot())
+        key = (arm, tuple(waiters), retreat, self._snapshot())
         if key in self._plans:
             return self._plans[key]
         if len(self._plans) >= PLAN_CACHE:
             self._plans.clear()
-        plan = self._plan_step_aside(arm, self.waiters_need(waiters))
+        if retreat:
+            plan = self._plan_retreat(arm, waiters)
+        else:
+            plan = self._plan_step_aside(arm, self.waiters_need(waiters))
         self._plans[key] = plan
         return plan
 
-    def _plan_step_aside(self, arm: int, need_all: IntArray) -> StepAside | None:
-        """The step-aside of ``arm`` that frees the most of what it holds of ``need_all``."""
+    def _plan_retreat(self, blocker: int, waiters: list[int]) -> StepAside | None:
+        """A waiter's step-aside that clears one of the blocker's ways out (the blocker steps
+        aside next): the quickest that leaves none of the way's elements occupied."""
+        best: StepAside | None = None
+        for way in self._blocked_ways(blocker, self.waiters_need(waiters)):
+            for w in waiters:
+                plan = self._plan_step_aside(w, way)
+                if plan is None or not plan.frees_all:
+                    continue
+                if best is None or plan.duration < best.duration:
+                    best = plan
+        return best
+
+    def _axis_candidates(
+        self, arm: int, need_all: IntArray
+    ) -> list[tuple[int, float, FloatArray]]:
+        """Axis steps of ``arm``'s tool: ``(needed elements left, duration s, q)``, best first.
+
+        Ranked by rest occupancy (cheap: IK + occupancy); the caller sweeps the best ones.
+        """
         p = self.planner
         rec = p.arms[arm]
-        if rec.q is None:
-            return None
+        assert rec.q is not None
         cell = p.cell
         kin = cell.arms[arm].kin
-        needed = intsets.intersect(p.table.of(arm), need_all)
-        if needed.size == 0:
-            return None
         X0 = kin.fk(rec.q)
         timing = p.timing
-        # Rank candidates by their rest occupancy (cheap: IK + occupancy), then sweep the best.
-        candidates: list[tuple[int, float, float, FloatArray, FloatArray]] = []
+        candidates: list[tuple[int, float, float, FloatArray]] = []
         for di, d in enumerate(STEP_DIRECTIONS):
             seed = rec.q
             for dist in STEP_DISTANCES:
@@ -240,14 +263,31 @@ class Allocation(Method):
                 if cell.ews_violation(arm, kin.sphere_centres(res.q)) is not None:
                     break
                 rest = cell.occupancy(arm, res.q)
-                left = int(intsets.intersect(rest, needed).size)
+                # judged against everything the waiters need, not only what the arm holds
+                # now: a place back on their way must not count as freeing it
+                left = int(intsets.intersect(rest, need_all).size)
                 dur = move_duration(dist, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
-                candidates.append((left, dur, float(di), X, res.q))
+                candidates.append((left, dur, float(di), res.q))
                 if left == 0:
                     break
         candidates.sort(key=lambda c: (c[0], c[1], c[2]))
-        for left, dur, _kind, _X, q_t in candidates:
-            if left >= needed.size:
+        return [(left, dur, q) for left, dur, _kind, q in candidates]
+
+    def _plan_step_aside(self, arm: int, need_all: IntArray) -> StepAside | None:
+        """The step-aside of ``arm`` that frees the most of what it holds of ``need_all``:
+        an axis step of the tool (paper §5) or, when none frees everything, a step back along
+        a joint line toward home if that leaves less in the way."""
+        p = self.planner
+        rec = p.arms[arm]
+        if rec.q is None:
+            return None
+        cell = p.cell
+        now_left = int(intsets.intersect(p.table.of(arm), need_all).size)
+        if now_left == 0:
+            return None
+        best: StepAside | None = None
+        for left, dur, q_t in self._axis_candidates(arm, need_all):
+            if left >= now_left:
                 break  # frees nothing: pointless
             try:
                 sw = cell.sweep(arm, rec.q, q_target=q_t)
@@ -256,8 +296,96 @@ class Allocation(Method):
             if not p.table.is_free_for(arm, sw.elements):
                 continue
             move = p.planned_move(rec, q_t, "step_aside", "D")
-            return StepAside(arm, move, sw, dur, left == 0)
-        return None
+            best = StepAside(arm, move, sw, dur, left == 0, left)
+            break
+        if best is not None and best.frees_all:
+            return best
+        home = self._toward_home(arm, need_all)
+        if home is not None and (best is None or home.left < best.left):
+            return home
+        return best
+
+    def _blocked_ways(self, arm: int, need_all: IntArray) -> list[IntArray]:
+        """Elements of ``arm``'s ways out that would free ``need_all`` but are held by others:
+        its joint lines home and its (at most three) best axis steps that free everything."""
+        p = self.planner
+        rec = p.arms[arm]
+        if rec.q is None:
+            return []
+        ways = [sw.elements for sw in self._home_lines(arm)]
+        for left, _dur, q_t in self._axis_candidates(arm, need_all)[:3]:
+            if left > 0:
+                break
+            try:
+                ways.append(p.cell.sweep(arm, rec.q, q_target=q_t).elements)
+            except PathError:
+                continue
+        return ways
+
+    def _home_lines(self, arm: int) -> list[PathSweep]:
+        """Joint-space lines from where ``arm`` stands toward its home pose, valid ones only.
+
+        Three targets: the home pose itself; the arm folded back (every joint but the first at
+        its home angle, the base keeps its heading); the base turned home (first joint only).
+        A line that leaves the arm's workspace is left out; folding first often keeps an arm
+        reaching across the cell clear of the other arm's own workspace.
+        """
+        p = self.planner
+        rec = p.arms[arm]
+        assert rec.q is not None
+        cell = p.cell
+        home_q = cell.arms[arm].home_q
+        fold = rec.q.copy()
+        fold[1:] = home_q[1:]
+        turn = rec.q.copy()
+        turn[0] = home_q[0]
+        lines: list[PathSweep] = []
+        for target in (home_q, fold, turn):
+            if float(np.max(np.abs(target - rec.q))) < 1e-6:
+                continue
+            try:
+                lines.append(cell.sweep(arm, rec.q, q_target=target, joint_line=True))
+            except PathError:
+                continue
+        return lines
+
+    def _toward_home(self, arm: int, need_all: IntArray) -> StepAside | None:
+        """A step back along a joint-space line toward the arm's home pose, or None.
+
+        Axis steps of the tool cannot free a way an arm blocks with its whole body (an arm
+        reaching across the cell, a big arm beside a small one); the cell keeps the home pose
+        clear, and the joint line to it is what ``goHome`` does.  Of the samples of the lines
+        of :meth:`_home_lines` (within their free parts), the one that leaves the fewest
+        needed elements, soonest, is chosen.
+        """
+        p = self.planner
+        rec = p.arms[arm]
+        assert rec.q is not None
+        cell = p.cell
+        now_left = int(intsets.intersect(p.table.of(arm), need_all).size)
+        timing = p.timing
+        best: tuple[int, float, PathSweep, int] | None = None
+        for sw in self._home_lines(arm):
+            blocked = p.table.blocked_elements(arm, sw.elements)
+            w_max = sw.segments if not np.any(blocked) else self.waiting_position(sw, blocked)
+            travel = np.concatenate(
+                ([0.0], np.cumsum(np.linalg.norm(np.diff(sw.tool_xyz, axis=0), axis=1)))
+            )
+            for w in range(1, w_max + 1):
+                left = int(intsets.intersect(cell.occupancy(arm, sw.q[w]), need_all).size)
+                dur = move_duration(
+                    float(travel[w]), timing.max_speed_mm_s * 1e-3, timing.accel_time_s
+                )
+                if best is None or (left, dur) < (best[0], best[1]):
+                    best = (left, dur, sw, w)
+                if left == 0:
+                    break
+        if best is None or best[0] >= now_left:
+            return None
+        left, dur, sw, w = best
+        part = sw if w == sw.segments else prefix_sweep(sw, w)
+        move = p.planned_move(rec, part.q[-1], "step_aside", "D")
+        return StepAside(arm, move, part, dur, left == 0, left)
 
     def resolve(self, now: float, out: list[Action]) -> bool:
         """Break a deadlock by one step-aside; True if a motion was released."""
@@ -280,10 +408,14 @@ class Allocation(Method):
         key = tuple(sorted(str(h.id) for h in heads if h is not None))
         plan = None
         if self._step_count.get(key, 0) < MAX_STEP_ASIDES:
+            retreat = False
             plan = self.plan_step_aside(arm, waiters)
-            if plan is not None and not p.table.is_free_for(arm, plan.sweep.elements):
+            if plan is None:
+                retreat = True
+                plan = self.plan_step_aside(arm, waiters, retreat=True)
+            if plan is not None and not p.table.is_free_for(plan.arm, plan.sweep.elements):
                 self._plans.clear()  # a remembered plan no longer fits: plan afresh
-                plan = self.plan_step_aside(arm, waiters)
+                plan = self.plan_step_aside(arm, waiters, retreat=retreat)
         if plan is None:
             if key not in self._unresolved:
                 self._unresolved.add(key)
@@ -302,11 +434,12 @@ class Allocation(Method):
         if len(self._step_count) > 1024:
             self._step_count.clear()
             self._unresolved.clear()
-        for_cmd = rec.head.id if rec.head is not None else plan.move.id
+        mover = p.arms[plan.arm]
+        for_cmd = mover.head.id if mover.head is not None else plan.move.id
         p.stats.step_asides += 1
-        if rec.state == "WAIT":
-            rec.head_wp_used = True  # from the new place it goes straight to its target
-        p._release(rec, plan.move, for_cmd, plan.sweep, out, now)
+        if mover.state == "WAIT":
+            mover.head_wp_used = True  # from the new place it goes straight to its target
+        p._release(mover, plan.move, for_cmd, plan.sweep, out, now)
         return True
 
 
