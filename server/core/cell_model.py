@@ -231,11 +231,14 @@ class CellModel:
         q_target: FloatArray | None = None,
         *,
         joint_line: bool = False,
+        refine_ends: bool = False,
     ) -> PathSweep:
         """Sweep of arm ``arm`` from ``q_start`` to a target pose or configuration (path model).
 
         ``joint_line``: a straight line in joint space to ``q_target`` whatever the arm's path
         model (a ``movePTPJointAbs`` target, which controllers move in joint space).
+        ``refine_ends``: extra samples near both ends, so that leaving a tight spot (an arm
+        right beside another's reservation) is not taken for touching it (step-asides).
         Raises :class:`PathError` (unreachable, branch flip) or :class:`OutOfWorkspace`.
         Successful sweeps are cached per exact (arm, start, target, ``joint_line``) for a cyclic
         program's next round (at most SWEEP_CACHE, least recently used first out): a sweep
@@ -248,12 +251,13 @@ class CellModel:
             b"" if X_target is None else np.asarray(X_target, dtype=np.float64).tobytes(),
             b"" if q_target is None else np.asarray(q_target, dtype=np.float64).tobytes(),
             joint_line,
+            refine_ends,
         )
         hit = self._sweep_cache.get(key)
         if hit is not None:
             self._sweep_cache.move_to_end(key)
             return hit
-        sw = self._sweep(arm, q_start, X_target, q_target, joint_line)
+        sw = self._sweep(arm, q_start, X_target, q_target, joint_line, refine_ends)
         for arr in (sw.q, sw.s, sw.tool_xyz, sw.elements, sw.first_segment, sw.last_segment):
             arr.setflags(write=False)
         sw.segment_chord.setflags(write=False)
@@ -271,6 +275,7 @@ class CellModel:
         X_target: FloatArray | None,
         q_target: FloatArray | None,
         joint_line: bool = False,
+        refine_ends: bool = False,
     ) -> PathSweep:
         a = self.arms[arm]
         if a.path_model == "joint" or (joint_line and q_target is not None):
@@ -281,13 +286,15 @@ class CellModel:
                 if res.q is None:
                     raise PathError(res.reason)
                 q_target = res.q
-            sw = sweep_joint(a.kin, self.grid, q_start, q_target)
+            sw = sweep_joint(a.kin, self.grid, q_start, q_target, refine_ends)
         else:
             if X_target is None:
                 if q_target is None:
                     raise ValueError("a target pose or configuration is needed")
                 X_target = a.kin.fk(q_target)
-            sw = sweep_linear(a.kin, self.grid, q_start, X_target, q_target=q_target)
+            sw = sweep_linear(
+                a.kin, self.grid, q_start, X_target, q_target=q_target, refine_ends=refine_ends
+            )
         self.check_sweep(arm, sw)
         common = self._common_part(sw)
         self.check_clear_of_fixed(arm, common)

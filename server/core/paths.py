@@ -44,6 +44,10 @@ singularity: the path is refused rather than modelled wrongly."""
 SWEEP_MARGIN = 0.0005
 """Added to the half-chord inflation (m) to cover curvature of a sphere's track in a segment."""
 MAX_SUBDIVISION = 6
+END_FRACTIONS = (1.0 / 16.0, 1.0 / 4.0)
+"""Extra samples at these fractions of the first segment (and mirrored, of the last)."""
+END_REFINE_CHORD = 0.004
+"""End segments whose spheres move less than this (m) are not refined."""
 
 SINGULAR_DET = 1e-9
 """``|det J|`` (6-joint arms; tool-frame Jacobian, m and rad) below which a sample is taken as
@@ -149,9 +153,10 @@ class _Refiner:
     all samples of a round at once) so that nothing is computed twice.
     """
 
-    def __init__(self, kin: ArmKinematics, config_at: _ConfigAt) -> None:
+    def __init__(self, kin: ArmKinematics, config_at: _ConfigAt, ends: bool = False) -> None:
         self.kin = kin
         self.config_at = config_at
+        self.ends = ends
 
     def run(
         self,
@@ -169,7 +174,7 @@ class _Refiner:
             jump = np.max(np.abs(q[1:] - q[:-1]), axis=1)
             split = np.flatnonzero((chord > MAX_SPHERE_STEP) | (jump > MAX_JOINT_STEP))
             if split.size == 0:
-                return q, s, centres, tool, det
+                return self.refine_ends(q, s, centres, tool, det)
             sm = 0.5 * (s[split] + s[split + 1])
             close = jump[split] <= MAX_JOINT_STEP
             qm = self.config_at.between_all(sm, q[split], q[split + 1], close, det[split])
@@ -182,6 +187,8 @@ class _Refiner:
             det = np.insert(det, at, dm)
         jump = np.max(np.abs(q[1:] - q[:-1]), axis=1)
         bad = np.flatnonzero(jump > MAX_JOINT_STEP)
+        if bad.size == 0:
+            return self.refine_ends(q, s, centres, tool, det)
         if bad.size:
             j = int(bad[0])
             raise PathError(
@@ -189,6 +196,49 @@ class _Refiner:
                 f"s = {s[j]:.2f}: the path crosses a singularity or flips branch"
             )
         return q, s, centres, tool, det
+
+
+    def refine_ends(
+        self, q: FloatArray, s: FloatArray, centres: FloatArray, tool: FloatArray, det: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Extra samples close to the start and the end (END_FRACTIONS of the end segments).
+
+        A segment's spheres are inflated by half its chord, so an arm standing right beside
+        another arm's reservation could not leave without seeming to touch it; short end
+        segments make the inflation at the standing poses tiny (a departure from, or arrival
+        at, a tight spot is modelled as it is).  Used for the planner's own step-asides, the
+        moves that must get out of tight spots (only when ``ends`` was set).
+        """
+        k = len(q)
+        if k < 2 or not self.ends:
+            return q, s, centres, tool, det
+        chord = _chords(centres)
+        fr = np.asarray(END_FRACTIONS)
+        pieces: list[tuple[int, FloatArray]] = []  # (segment, fractions)
+        if k == 2:
+            if chord[0] > END_REFINE_CHORD:
+                pieces.append((0, np.concatenate([fr, 1.0 - fr[::-1]])))
+        else:
+            if chord[0] > END_REFINE_CHORD:
+                pieces.append((0, fr))
+            if chord[-1] > END_REFINE_CHORD:
+                pieces.append((k - 2, 1.0 - fr[::-1]))
+        if not pieces:
+            return q, s, centres, tool, det
+        seg = np.concatenate([np.full(len(f), i) for i, f in pieces])
+        frac = np.concatenate([f for _, f in pieces])
+        sm = s[seg] + frac * (s[seg + 1] - s[seg])
+        close = np.ones(len(seg), dtype=np.bool_)
+        qm = self.config_at.between_all(sm, q[seg], q[seg + 1], close, det[seg])
+        cm, tm, dm = self.kin.path_geometry(qm)
+        order = np.argsort(np.concatenate([s, sm]), kind="stable")
+        return (
+            np.concatenate([q, qm])[order],
+            np.concatenate([s, sm])[order],
+            np.concatenate([centres, cm])[order],
+            np.concatenate([tool, tm])[order],
+            np.concatenate([det, dm])[order],
+        )
 
 
 class _ConfigAt:
@@ -348,11 +398,13 @@ def sweep_linear(
     X_target: FloatArray,
     step: float = PATH_STEP,
     q_target: FloatArray | None = None,
+    refine_ends: bool = False,
 ) -> PathSweep:
     """Straight tool line from the pose at ``q_start`` to ``X_target`` (4x4 in W).
 
     ``q_target``, when given, is the configuration the arm is known to end in (the last sample
-    is replaced by it after checking it reaches the same pose).
+    is replaced by it after checking it reaches the same pose).  ``refine_ends``: extra
+    samples near both ends (:meth:`_Refiner.refine_ends`).
     """
     qt = None if q_target is None else _checked_q_target(kin, q_target, X_target)
     X0 = kin.fk(q_start)
@@ -365,12 +417,12 @@ def sweep_linear(
     closed = _follow_closed_form(kin, cfg, q0, s_all, qt)
     if closed is not None:
         q, geometry = closed
-        q, s_arr, centres, tool, det = _Refiner(kin, cfg).run(q, s_all, geometry)
+        q, s_arr, centres, tool, det = _Refiner(kin, cfg, refine_ends).run(q, s_all, geometry)
     else:
         q_list = _follow_iterative(cfg, q0, s_all)
         if qt is not None:
             q_list[-1] = qt
-        q, s_arr, centres, tool, det = _Refiner(kin, cfg).run(np.stack(q_list), s_all)
+        q, s_arr, centres, tool, det = _Refiner(kin, cfg, refine_ends).run(np.stack(q_list), s_all)
     _check_one_branch(kin, det, s_arr)
     return sweep_samples(kin, grid, q, s_arr, "linear", length, centres, tool)
 
@@ -435,16 +487,21 @@ class _JointConfigAt(_ConfigAt):
 
 
 def sweep_joint(
-    kin: ArmKinematics, grid: VoxelGrid, q_start: FloatArray, q_target: FloatArray
+    kin: ArmKinematics,
+    grid: VoxelGrid,
+    q_start: FloatArray,
+    q_target: FloatArray,
+    refine_ends: bool = False,
 ) -> PathSweep:
-    """Straight line in joint space from ``q_start`` to ``q_target`` (rad)."""
+    """Straight line in joint space from ``q_start`` to ``q_target`` (rad); ``refine_ends``
+    as for :func:`sweep_linear`."""
     q0 = np.asarray(q_start, dtype=np.float64)
     q1 = np.asarray(q_target, dtype=np.float64)
     cfg = _JointConfigAt(q0, q1)
     n = max(1, math.ceil(float(np.max(np.abs(q1 - q0))) / 0.05))
     s_list = [float(v) for v in np.linspace(0.0, 1.0, n + 1)]
     q_list = [cfg(sv, q0) for sv in s_list]
-    q, s_arr, centres, tool, _ = _Refiner(kin, cfg).run(np.stack(q_list), np.array(s_list))
+    q, s_arr, centres, tool, _ = _Refiner(kin, cfg, refine_ends).run(np.stack(q_list), np.array(s_list))
     length = float(np.sum(np.linalg.norm(np.diff(tool, axis=0), axis=1)))
     return sweep_samples(kin, grid, q, s_arr, "joint", length, centres, tool)
 

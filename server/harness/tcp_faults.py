@@ -328,6 +328,8 @@ async def link_cut_run(config: CellConfig, cell: CellModel, speed: float) -> Tcp
         await apps.queue(a1, ["C11"])  # arm1 works again from where it stands
         await apps.settle()
         for arm, known, arm1_busy in releases[n_before:]:
+            if arm == "arm1":
+                break  # arm1 released again: its motion from here on is planned and reserved
             if not known or arm1_busy:
                 run.problems.append(f"{arm} released while arm1 moved unobserved")
 

@@ -146,6 +146,8 @@ async def test_controller_link_cut_mid_motion(rig_factory: Callable[..., Rig]) -
     assert after_cut, "arm2 was never released"
     for r in after_cut:
         assert r["links_up"] and r["positions_known"], r
+        if r["arm"] == "arm1":
+            break  # arm1 released again (e.g. a step-aside): planned and reserved from here on
         assert not r["sim_busy"]["arm1"], f"released while arm1 still moved unobserved: {r}"
     # arm1 itself works again, from where it really stands
     await app1.wait_done(await app1.movePTPCartesianAbs(table3_X("arm1", "C11")), timeout=30.0)

@@ -54,6 +54,8 @@ STEP_DIRECTIONS: tuple[tuple[float, float, float], ...] = (
 """Step-aside directions: the six axis directions of W (paper §5, Fig. 13)."""
 STEP_DISTANCES = tuple(0.025 * k for k in range(1, 17))
 """Candidate step-aside distances (m): 25 mm to 400 mm in element-sized steps."""
+MIN_WP_TRAVEL = 0.01
+"""A waiting position closer than this (m, largest link-sphere travel) is not worth a move."""
 PLAN_CACHE = 64
 """Step-aside plans remembered (per unchanged cell state; see ``plan_step_aside``)."""
 MAX_STEP_ASIDES = 6
@@ -124,7 +126,7 @@ class Allocation(Method):
         blockers = table.blockers(rec.index, sweep.elements)
         if self.use_waiting_positions and not rec.head_wp_used:
             w = self.waiting_position(sweep, blocked)
-            if w >= 1:
+            if w >= 1 and float(np.sum(sweep.segment_chord[:w])) >= MIN_WP_TRAVEL:
                 part = prefix_sweep(sweep, w)
                 move = self.planner.planned_move(rec, part.q[-1], "wp", "W")
                 return Decision(go=(move, part))
@@ -290,7 +292,7 @@ class Allocation(Method):
             if left >= now_left:
                 break  # frees nothing: pointless
             try:
-                sw = cell.sweep(arm, rec.q, q_target=q_t)
+                sw = cell.sweep(arm, rec.q, q_target=q_t, refine_ends=True)
             except PathError:
                 continue
             if not p.table.is_free_for(arm, sw.elements):
@@ -317,7 +319,7 @@ class Allocation(Method):
             if left > 0:
                 break
             try:
-                ways.append(p.cell.sweep(arm, rec.q, q_target=q_t).elements)
+                ways.append(p.cell.sweep(arm, rec.q, q_target=q_t, refine_ends=True).elements)
             except PathError:
                 continue
         return ways
@@ -344,7 +346,9 @@ class Allocation(Method):
             if float(np.max(np.abs(target - rec.q))) < 1e-6:
                 continue
             try:
-                lines.append(cell.sweep(arm, rec.q, q_target=target, joint_line=True))
+                lines.append(
+                    cell.sweep(arm, rec.q, q_target=target, joint_line=True, refine_ends=True)
+                )
             except PathError:
                 continue
         return lines

@@ -390,7 +390,11 @@ def test_an_unresolvable_deadlock_is_planned_once_not_every_tick(  # type: ignor
     ic.submit("arm1", move("a", C12))
     ic.run(t_max=40.0)
     assert "a" not in ic.completed["arm1"]
-    assert 1 <= len(calls) <= 3, f"planned {len(calls)} times for one unchanged deadlock"
+    # planned for the step-aside and for a waiter's retreat, once each per way: a handful
+    assert 1 <= len(calls) <= 8, f"planned {len(calls)} times for one unchanged deadlock"
+    n = len(calls)
+    ic.run(t_max=80.0)  # 4000 more ticks of the same deadlock: no search at all
+    assert len(calls) == n, f"planned again {len(calls) - n} times with nothing changed"
     unresolved = [
         e for e in ic.notices("arm1") if isinstance(e, Waiting) and "unresolved" in e.reason
     ]
