@@ -51,6 +51,11 @@ class ReturnId(IntEnum):
     command ended (e.g. killed); the restarted daemon reports it failed (``failed`` event with
     ``recovered: true``).  A command that was in flight may have completed at the controller:
     its outcome is unknown."""
+    DEADLOCK = -111
+    """The command waited in a deadlock no step-aside resolved (the arm it waits for has no
+    pose found that frees its path) for longer than the cell's ``deadlock_fail_s``; it is
+    failed (``failed`` event) so that the application can choose another way instead of
+    waiting forever."""
 
 
 MCI_CODES: frozenset[ReturnId] = frozenset(r for r in ReturnId if r.value > -100)
@@ -87,6 +92,7 @@ REJECT_RC: dict[str, ReturnId] = {
     "queue_full": ReturnId.FULL_MOTION_QUEUE_ERR,
     "bad_command": ReturnId.VALUE_ERR,
     "failed": ReturnId.NG,
+    "deadlock": ReturnId.DEADLOCK,
 }
 """The ``rc`` of a reply or event for a planner rejection / failure code."""
 

@@ -129,6 +129,9 @@ class TimingConfig(_Model):
     """Time a controller spends per command besides moving (acceptance, settling)."""
     stale_feedback_s: Annotated[float, Field(gt=0)] = 0.5
     """Feedback older than this holds new releases for that arm (fail closed)."""
+    deadlock_fail_s: Annotated[float, Field(gt=0)] = 10.0
+    """A command waiting this long in a deadlock no step-aside resolves is failed (code
+    ``deadlock``) instead of waiting forever."""
 
 
 class NetworkConfig(_Model):

@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
             "invariant_violations",
             "stalls",
             "failed_commands",
+            "deadlock_failures",
             "min_clearance_mm",
             "first_failure_seed",
             "wall_s",

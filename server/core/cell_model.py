@@ -127,9 +127,9 @@ class CellModel:
         self.common_count = int(np.count_nonzero(self.common_mask))
         self._occ_cache: dict[tuple[int, bytes], IntArray] = {}
         self._fixed: dict[int, IntArray] = {}
-        self._sweep_cache: OrderedDict[tuple[int, float, bytes, bytes, bytes, bool], PathSweep] = (
-            OrderedDict()
-        )
+        self._sweep_cache: OrderedDict[
+            tuple[int, float, bytes, bytes, bytes, bool, bool], PathSweep
+        ] = OrderedDict()
 
     # ------------------------------------------------------------------ lookups
     def arm_index(self, name: str) -> int:

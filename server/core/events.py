@@ -18,7 +18,9 @@ from protocol.commands import ControllerCommand
 
 ArmStateName = Literal["IDLE", "BUSY", "WAIT"]
 
-RejectCode = Literal["unreachable", "out_of_workspace", "queue_full", "bad_command", "failed"]
+RejectCode = Literal[
+    "unreachable", "out_of_workspace", "queue_full", "bad_command", "failed", "deadlock"
+]
 
 
 @dataclass(frozen=True)

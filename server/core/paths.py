@@ -197,7 +197,6 @@ class _Refiner:
             )
         return q, s, centres, tool, det
 
-
     def refine_ends(
         self, q: FloatArray, s: FloatArray, centres: FloatArray, tool: FloatArray, det: FloatArray
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -501,7 +500,9 @@ def sweep_joint(
     n = max(1, math.ceil(float(np.max(np.abs(q1 - q0))) / 0.05))
     s_list = [float(v) for v in np.linspace(0.0, 1.0, n + 1)]
     q_list = [cfg(sv, q0) for sv in s_list]
-    q, s_arr, centres, tool, _ = _Refiner(kin, cfg, refine_ends).run(np.stack(q_list), np.array(s_list))
+    q, s_arr, centres, tool, _ = _Refiner(kin, cfg, refine_ends).run(
+        np.stack(q_list), np.array(s_list)
+    )
     length = float(np.sum(np.linalg.norm(np.diff(tool, axis=0), axis=1)))
     return sweep_samples(kin, grid, q, s_arr, "joint", length, centres, tool)
 

@@ -138,6 +138,8 @@ class PlannerStats:
     step_asides: int = 0
     releases: int = 0
     faults: int = 0
+    deadlock_failures: int = 0
+    """Waiting commands failed because their deadlock stayed unresolved (``deadlock_fail_s``)."""
 
 
 class Planner:
@@ -713,6 +715,23 @@ class Planner:
         origin = cmd.origin if isinstance(cmd, PtpMove) else "app"
         out.append(Release(rec.name, cmd, for_cmd))
         out.append(Notify(rec.name, Started(for_cmd, cmd.id, origin)))
+
+    def fail_head(
+        self, rec: ArmRecord, code: RejectCode, reason: str, out: list[Action], now: float
+    ) -> None:
+        """End ``rec``'s waiting head command as failed (``code``, ``reason``); the arm stands
+        where it is and its next command, if any, is planned from there."""
+        if not rec.queue or rec.state == "BUSY":
+            return
+        head, _t = rec.queue.popleft()
+        rec.head_sweep = None
+        rec.head_wp_used = False
+        rec.head_waiting_reported = False
+        if code == "deadlock":
+            self.stats.deadlock_failures += 1
+        out.append(Notify(rec.name, Failed(head.id, code, reason)))
+        if not rec.queue and rec.state == "WAIT":
+            self._set_state(rec, "queue_empty", out, now)
 
     def planned_move(self, rec: ArmRecord, q: FloatArray, origin: Origin, label: str) -> PtpMove:
         """A planner-made move of ``rec`` to configuration ``q`` (waiting position, step-aside).

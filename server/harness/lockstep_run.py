@@ -69,6 +69,8 @@ class RunResult:
     first_violation: str = ""
     realtime_factor: float = math.inf
     commands_done: int = 0
+    deadlock_failures: int = 0
+    """Commands failed because their deadlock stayed unresolved (code ``deadlock``)."""
 
 
 def run_programs(
@@ -207,6 +209,7 @@ def run_programs(
         min_clearance_m=stats.min_clearance_m,
         waiting_positions=planner.stats.waiting_positions,
         step_asides=planner.stats.step_asides,
+        deadlock_failures=planner.stats.deadlock_failures,
         invariant_violations=violations,
         failed=failed,
         rejected=rejected,

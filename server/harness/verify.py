@@ -31,6 +31,7 @@ from server.harness.lockstep_run import ProgramStep, run_programs
 from server.harness.scenario_setup import SEED_Q
 
 FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
 
 COMMON_BIAS = 0.6
 """Share of PTP targets drawn inside the common workspace."""
@@ -53,6 +54,9 @@ class VerifyReport:
     invariant_violations: int = 0
     stalls: int = 0
     failed_commands: int = 0
+    deadlock_failures: int = 0
+    """Of ``failed_commands``: failed after waiting ``deadlock_fail_s`` in a deadlock no
+    step-aside resolved (the other arm keeps the space in every pose tried)."""
     min_clearance_m: float = math.inf
     first_failure_seed: int | None = None
     first_failure: str = ""
@@ -72,6 +76,7 @@ class VerifyReport:
             "invariant_violations": self.invariant_violations,
             "stalls": self.stalls,
             "failed_commands": self.failed_commands,
+            "deadlock_failures": self.deadlock_failures,
             "min_clearance_mm": _mm(self.min_clearance_m),
             "first_failure_seed": self.first_failure_seed,
             "first_failure": self.first_failure,
@@ -97,6 +102,14 @@ class ScenarioGenerator:
         else:
             self.common_lo = self.centre + np.array([-0.25, -0.25, 0.1])
             self.common_hi = self.centre + np.array([0.25, 0.25, 0.45])
+
+    def start_occupancy(self, arm: int, q: FloatArray) -> IntArray:
+        """Elements arm ``arm`` standing at ``q`` occupies with its tracking margin: start poses
+        must be apart by that much, or the first motion of either would already reserve
+        elements the other stands in (the cell's own model calls such arms touching)."""
+        kin = self.cell.arms[arm].kin
+        grown = kin.lms.radius + kin.tracking_margin
+        return self.cell.common_only(self.cell.grid.occupied(kin.sphere_centres(q), grown))
 
     def _seeds(self, arm: int) -> list[FloatArray]:
         a = self.cell.arms[arm]
@@ -148,7 +161,7 @@ class ScenarioGenerator:
                 got = self.valid_target(rng, a.index, common=False, seed_q=None)
                 if got is None:
                     continue
-                occ = cell.occupancy(a.index, got[1])
+                occ = self.start_occupancy(a.index, got[1])
                 if any(np.intersect1d(occ, o).size for o in occupied):
                     continue
                 q_start[a.name] = got[1]
@@ -157,7 +170,7 @@ class ScenarioGenerator:
             else:
                 # no random pose on its own side is clear of the others' starts (a small arm
                 # beside a big one): start at the arm's home pose, which a cell keeps clear
-                occ = cell.occupancy(a.index, a.home_q)
+                occ = self.start_occupancy(a.index, a.home_q)
                 if any(np.intersect1d(occ, o).size for o in occupied):
                     raise RuntimeError(f"seed {seed}: no free start pose for {a.name}")
                 q_start[a.name] = a.home_q.copy()
@@ -237,6 +250,7 @@ def verify_random(
         rep.collision_scenarios += res.collisions > 0
         rep.invariant_violations += res.invariant_violations
         rep.failed_commands += len(res.failed)
+        rep.deadlock_failures += res.deadlock_failures
         stalled = not res.completed
         rep.stalls += stalled
         rep.sim_s += res.makespan

@@ -56,6 +56,12 @@ STEP_DISTANCES = tuple(0.025 * k for k in range(1, 17))
 """Candidate step-aside distances (m): 25 mm to 400 mm in element-sized steps."""
 MIN_WP_TRAVEL = 0.01
 """A waiting position closer than this (m, largest link-sphere travel) is not worth a move."""
+SAMPLED_POSES = 256
+"""Joint-space samples the last-resort step-aside search tries (half near the arm's pose)."""
+SAMPLED_SWEEPS = 8
+"""Joint lines swept at most for the sampled poses that free everything, nearest first."""
+SAMPLE_SEED = 20_130_601
+"""Seed of the sampled step-aside search (deterministic: same cell state, same plan)."""
 PLAN_CACHE = 64
 """Step-aside plans remembered (per unchanged cell state; see ``plan_step_aside``)."""
 MAX_STEP_ASIDES = 6
@@ -111,7 +117,8 @@ class Allocation(Method):
         self.idle_grace_s = idle_grace_s
         self._step_count: dict[tuple[str, ...], int] = {}
         self._plans: dict[tuple[object, ...], StepAside | None] = {}
-        self._unresolved: set[tuple[str, ...]] = set()
+        self._unresolved: dict[tuple[str, ...], float] = {}
+        """Deadlocks (by their waiting heads) no step-aside resolves, with the time (s) since."""
 
     # ------------------------------------------------------------------ release
     def decide(
@@ -238,9 +245,7 @@ class Allocation(Method):
                     best = plan
         return best
 
-    def _axis_candidates(
-        self, arm: int, need_all: IntArray
-    ) -> list[tuple[int, float, FloatArray]]:
+    def _axis_candidates(self, arm: int, need_all: IntArray) -> list[tuple[int, float, FloatArray]]:
         """Axis steps of ``arm``'s tool: ``(needed elements left, duration s, q)``, best first.
 
         Ranked by rest occupancy (cheap: IK + occupancy); the caller sweeps the best ones.
@@ -304,8 +309,64 @@ class Allocation(Method):
             return best
         home = self._toward_home(arm, need_all)
         if home is not None and (best is None or home.left < best.left):
-            return home
+            best = home
+        if best is not None and best.frees_all:
+            return best
+        sampled = self._sampled_pose(arm, need_all)
+        if sampled is not None:
+            return sampled
         return best
+
+    def _sampled_pose(self, arm: int, need_all: IntArray) -> StepAside | None:
+        """A pose found by sampling joint space that frees everything, reached on a free
+        joint line, or None (the last resort of the step-aside search).
+
+        SAMPLED_POSES configurations (uniform within the joint limits, and near the current
+        one), from a fixed seed: the search is deterministic.  A pose is kept only if it stays
+        in the arm's workspace, puts no link sphere lower than the arm's lowest sphere now or
+        at home (no step-aside dives under the table) and occupies nothing the waiters need;
+        the nearest (largest joint step) whose joint line is free wins.
+        """
+        p = self.planner
+        rec = p.arms[arm]
+        assert rec.q is not None
+        cell = p.cell
+        kin = cell.arms[arm].kin
+        rng = np.random.default_rng(SAMPLE_SEED + arm)
+        lo = np.maximum(kin.q_lower, -np.pi)
+        hi = np.minimum(kin.q_upper, np.pi)
+        n = SAMPLED_POSES // 2
+        wide = rng.uniform(lo, hi, size=(n, kin.nq))
+        near = np.clip(rec.q + rng.normal(0.0, 0.6, size=(n, kin.nq)), lo, hi)
+        qs = np.concatenate([near, wide])
+        centres, _tool, _det = kin.path_geometry(qs)
+        now_c, _t, _d = kin.path_geometry(np.stack([rec.q, cell.arms[arm].home_q]))
+        z_min = float(now_c[:, :, 2].min()) - 1e-6
+        ok = centres[:, :, 2].min(axis=1) >= z_min
+        step = np.abs(qs - rec.q).max(axis=1)
+        found: list[tuple[float, int]] = []
+        r = kin.lms.radius
+        for i in np.flatnonzero(ok)[np.argsort(step[ok], kind="stable")].tolist():
+            if cell.ews_violation(arm, centres[i]) is not None:
+                continue
+            occ = cell.common_only(cell.grid.occupied(centres[i], r))
+            if intsets.intersect(occ, need_all).size:
+                continue
+            found.append((float(step[i]), i))
+            if len(found) >= SAMPLED_SWEEPS:
+                break
+        timing = p.timing
+        for _step, i in found:
+            try:
+                sw = cell.sweep(arm, rec.q, q_target=qs[i], joint_line=True, refine_ends=True)
+            except PathError:
+                continue
+            if not p.table.is_free_for(arm, sw.elements):
+                continue
+            dur = move_duration(sw.length, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
+            move = p.planned_move(rec, sw.q[-1], "step_aside", "D")
+            return StepAside(arm, move, sw, dur, True, 0)
+        return None
 
     def _blocked_ways(self, arm: int, need_all: IntArray) -> list[IntArray]:
         """Elements of ``arm``'s ways out that would free ``need_all`` but are held by others:
@@ -421,19 +482,34 @@ class Allocation(Method):
                 self._plans.clear()  # a remembered plan no longer fits: plan afresh
                 plan = self.plan_step_aside(arm, waiters, retreat=retreat)
         if plan is None:
-            if key not in self._unresolved:
-                self._unresolved.add(key)
-                why = (
-                    "no step-aside found"
-                    if self._step_count.get(key, 0) < MAX_STEP_ASIDES
-                    else f"still blocked after {MAX_STEP_ASIDES} step-asides"
-                )
+            why = (
+                "no step-aside found"
+                if self._step_count.get(key, 0) < MAX_STEP_ASIDES
+                else f"still blocked after {MAX_STEP_ASIDES} step-asides"
+            )
+            since = self._unresolved.get(key)
+            if since is None:
+                self._unresolved[key] = now
                 for w in waiters:
                     wr = p.arms[w]
                     if wr.head is not None:
                         reason = f"deadlock with {rec.name} unresolved: {why}"
                         out.append(Notify(wr.name, Waiting(wr.head.id, reason, (rec.name,))))
-            return False
+                return False
+            limit = p.timing.deadlock_fail_s
+            if now - since < limit:
+                return False
+            # bounded waiting: every accepted command ends, done or failed with a reason
+            del self._unresolved[key]
+            for w in waiters:
+                reason = (
+                    f"deadlock with {rec.name} unresolved for {limit:g} s ({why}): the path "
+                    f"needs space {rec.name} keeps occupying; move {rec.name} or choose "
+                    "another target"
+                )
+                p.fail_head(p.arms[w], "deadlock", reason, out, now)
+            return True
+        self._unresolved.pop(key, None)
         self._step_count[key] = self._step_count.get(key, 0) + 1
         if len(self._step_count) > 1024:
             self._step_count.clear()

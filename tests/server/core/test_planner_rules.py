@@ -12,6 +12,7 @@ from server.core.arm_state import IllegalTransition, transition
 from server.core.events import (
     Accepted,
     Done,
+    Failed,
     Fault,
     Rejected,
     Release,
@@ -399,3 +400,42 @@ def test_an_unresolvable_deadlock_is_planned_once_not_every_tick(  # type: ignor
         e for e in ic.notices("arm1") if isinstance(e, Waiting) and "unresolved" in e.reason
     ]
     assert len(unresolved) == 1
+
+
+def test_an_unresolved_deadlock_fails_the_waiting_command_after_the_bound(  # type: ignore[no-untyped-def]
+    paper_cell, monkeypatch
+) -> None:
+    """Bounded waiting: a command no step-aside can free fails with code ``deadlock`` after
+    ``deadlock_fail_s`` (not before), and the arm goes on with its next command."""
+    import server.core.methods.allocation as allocation_module
+
+    monkeypatch.setattr(allocation_module, "MAX_STEP_ASIDES", 0)
+    p = Planner(paper_cell, Allocation())
+    limit = paper_cell.config.timing.deadlock_fail_s
+    q = {"arm1": q_at(paper_cell, "arm1", C11), "arm2": q_at(paper_cell, "arm2", C21)}
+    ic = IdealCell(paper_cell, p, q)
+    ic.start()
+    ic.submit("arm2", move("b", C22))
+    ic.run(t_max=20.0)
+    ic.submit("arm1", move("a", C12))
+    ic.submit("arm1", Dwell("after", 0.2))
+
+    def unresolved() -> list[Waiting]:
+        return [
+            e for e in ic.notices("arm1") if isinstance(e, Waiting) and "unresolved" in e.reason
+        ]
+
+    while not unresolved() and ic.now < 60.0:  # it goes to its waiting position first
+        ic.step()
+    assert unresolved(), "the deadlock should be reported unresolved"
+    t0 = ic.now
+    ic.run(t_max=t0 + limit - 0.5)
+    assert not [e for e in ic.notices("arm1") if isinstance(e, Failed)], "failed too early"
+    assert p.arm("arm1").queue, "the command must still be queued within the bound"
+    ic.run(t_max=t0 + limit + 1.5)
+    failed = [e for e in ic.notices("arm1") if isinstance(e, Failed)]
+    assert [(e.cmd_id, e.code) for e in failed] == [("a", "deadlock")]
+    assert "unresolved" in failed[0].reason
+    assert "after" in ic.completed["arm1"], "the next command runs"
+    assert p.stats.deadlock_failures == 1
+    assert ic.invariant_failures == []

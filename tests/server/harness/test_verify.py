@@ -10,7 +10,7 @@ import pytest
 
 from robots.cell import load_cell
 from server.cli import main
-from server.harness.verify import ScenarioGenerator, verify_random
+from server.harness.verify import ScenarioGenerator, VerifyReport, verify_random
 
 CELLS = Path(__file__).resolve().parents[3] / "deploy" / "cells"
 
@@ -44,6 +44,53 @@ def test_scenarios_are_reproducible_from_their_seed(paper_cell) -> None:  # type
 def test_other_cells_never_collide(cell_name: str) -> None:
     rep = verify_random(load_cell(CELLS / f"{cell_name}.toml"), 1, 5, method="allocation")
     assert rep.collisions == 0 and rep.invariant_violations == 0 and rep.stalls == 0
+
+
+def _clean(rep: VerifyReport) -> None:
+    assert rep.collisions == 0, rep.failures
+    assert rep.invariant_violations == 0, rep.failures
+    assert rep.stalls == 0, rep.failures
+    assert rep.first_failure_seed is None
+
+
+def test_two_hundred_paper_scenarios_are_clean(paper_cell) -> None:  # type: ignore[no-untyped-def]
+    """The CI share of the 10 000-scenario run: collisions, invariants and stalls all zero."""
+    rep = verify_random(paper_cell.config, 200, 20_000, method="allocation", cell=paper_cell)
+    assert rep.scenarios == 200 and rep.commands > 1000
+    _clean(rep)
+
+
+@pytest.mark.parametrize(
+    ("cell_name", "n", "seed"),
+    [("three_arms", 12, 30_000), ("four_arms", 12, 30_000), ("ur_pair", 8, 30_000)],
+)
+def test_the_other_cells_scenarios_are_clean(cell_name: str, n: int, seed: int) -> None:
+    rep = verify_random(load_cell(CELLS / f"{cell_name}.toml"), n, seed, method="allocation")
+    assert rep.scenarios == n
+    _clean(rep)
+
+
+@pytest.mark.parametrize(
+    ("cell_name", "seed"),
+    [
+        # an idle arm stepped 125 mm off the waiter's way and straight back onto it, six times
+        # (candidates were judged against what it held, not against all the waiter needs)
+        ("paper", 24),
+        # an arm reaching across the cell: no axis step frees the way, every joint line home
+        # crosses the other arm's own workspace; the waiter steps back to clear its way out
+        ("paper", 37),
+        ("paper", 259),
+        # two waiting arms side by side: any departure seemed to touch the other (half-chord
+        # inflation of the first segment); step-asides are refined at both ends
+        ("paper", 276),
+        # a UR5 beside a UR3: its way home starts in the waiter's elements; the waiter retreats
+        ("ur_pair", 9),
+    ],
+)
+def test_deadlocks_that_once_stalled_are_resolved(cell_name: str, seed: int) -> None:
+    rep = verify_random(load_cell(CELLS / f"{cell_name}.toml"), 1, seed, method="allocation")
+    _clean(rep)
+    assert rep.commands > 0
 
 
 def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
