@@ -59,7 +59,8 @@ from server.core.events import (
     TaskDone,
     Waiting,
 )
-from server.core.paths import PathError, PathSweep
+from server.core import intsets
+from server.core.paths import SWEEP_MARGIN, PathError, PathSweep
 from server.core.probe import OccupancyProbe
 from server.core.reservations import ReservationTable
 
@@ -77,6 +78,9 @@ not where the planner thinks (checked together with the reservation itself)."""
 DISAGREE_LIMIT = 3
 """Consecutive feedback reports outside the reservation before the arm is declared in fault
 (one late or reordered report is not enough)."""
+STANDING_MARGIN = SWEEP_MARGIN
+"""Around an arm that ended a motion, the held elements within this much more (m) than its
+sphere radius are kept (the controller's µm end error; see ``Planner._standing_keep``)."""
 FROZEN_EPS_RAD = 1e-7
 """Largest joint change (rad, max-norm) between two reports that still counts as *no change*.
 A stuck link or encoder repeats the same numbers exactly; a moving arm changes by orders of
@@ -272,8 +276,7 @@ class Planner:
         if sweep is not None:
             rec.q = sweep.q[-1].copy()
             if self.method.reserves:
-                keep = self.cell.occupancy(rec.index, rec.q)
-                self.table.keep_only(rec.index, keep)
+                self.table.keep_only(rec.index, self._standing_keep(rec.index, rec.q))
         rec.inflight = None
         rec.inflight_sweep = None
         rec.progress = 0
@@ -291,6 +294,23 @@ class Planner:
             rec.head_sweep = None  # the arm moved: re-plan the head from here
         out.extend(self._dispatch(now))
         return out
+
+    def _standing_keep(self, arm: int, q: FloatArray) -> IntArray:
+        """What an arm that ended a motion at (modelled) ``q`` keeps: its occupancy there and,
+        of what it holds, the elements within STANDING_MARGIN more.
+
+        The controller ends a few µm (its IK tolerance) from the modelled end; an element
+        grazed by a sphere can flip in or out over that.  The end segment of the sweep reserved
+        at least SWEEP_MARGIN around the end pose, so keeping the held part of that shell is
+        always possible and covers the difference.
+        """
+        occ = self.cell.occupancy(arm, q)
+        kin = self.cell.arms[arm].kin
+        shell = self.cell.common_only(
+            self.cell.grid.occupied(kin.sphere_centres(q), kin.lms.radius + STANDING_MARGIN)
+        )
+        held = intsets.intersect(shell, self.table.of(arm))
+        return intsets.union(occ, held)
 
     def motion_failed(
         self, arm: str, cmd_id: str, reason: str, now: float, seq: int | None = None

@@ -85,9 +85,12 @@ def test_the_other_cells_scenarios_are_clean(cell_name: str, n: int, seed: int) 
         ("paper", 276),
         # a UR5 beside a UR3: its way home starts in the waiter's elements; the waiter retreats
         ("ur_pair", 9),
+        # not a stall: an arm standing after a step-aside, 6e-7 rad from its modelled end, had
+        # one element more than it held for 8 s (the standing reservation keeps a 0.5 mm shell)
+        ("four_arms", 187),
     ],
 )
-def test_deadlocks_that_once_stalled_are_resolved(cell_name: str, seed: int) -> None:
+def test_scenarios_that_once_failed_are_clean(cell_name: str, seed: int) -> None:
     rep = verify_random(load_cell(CELLS / f"{cell_name}.toml"), 1, seed, method="allocation")
     _clean(rep)
     assert rep.commands > 0
