@@ -40,6 +40,7 @@ import numpy as np
 import numpy.typing as npt
 
 from protocol.commands import Command, ControllerCommand, Dwell, Gripper, Origin, PtpMove, TaskEnd
+from server.core import intsets
 from server.core.arm_state import Trigger, transition
 from server.core.cell_model import CellModel, OutOfWorkspace
 from server.core.events import (
@@ -59,7 +60,6 @@ from server.core.events import (
     TaskDone,
     Waiting,
 )
-from server.core import intsets
 from server.core.paths import SWEEP_MARGIN, PathError, PathSweep
 from server.core.probe import OccupancyProbe
 from server.core.reservations import ReservationTable
