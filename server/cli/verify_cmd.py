@@ -41,7 +41,12 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
 
-    rep = verify_random(config, args.scenarios, args.seed, method=method, progress=progress)
+    if args.jobs < 1:
+        print("cospace verify: --jobs must be at least 1", file=sys.stderr)
+        return 2
+    rep = verify_random(
+        config, args.scenarios, args.seed, method=method, progress=progress, jobs=args.jobs
+    )
     out = rep.as_json()
     if args.json:
         print(json.dumps(out))
@@ -129,6 +134,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     r.add_argument("--seed", type=int, default=1, metavar="S")
     r.add_argument("--method", choices=METHOD_NAMES, default="allocation")
     r.add_argument("--no-avoidance", action="store_true", help="run without the planner")
+    r.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="worker processes (scenarios are independent; totals are the same)",
+    )
     r.add_argument("--json", action="store_true", help="print one JSON object")
     r.set_defaults(func=run)
     f = sub.add_parser("faults", help="random scenarios under feedback-link faults (the matrix)")

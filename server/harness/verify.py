@@ -13,6 +13,7 @@ replays it.
 from __future__ import annotations
 
 import math
+import multiprocessing
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -219,6 +220,38 @@ def _bound(config: CellConfig, programs: dict[str, list[ProgramStep]]) -> float:
     return 3.0 * total + 30.0
 
 
+CHUNK = 10
+"""Scenarios per worker task when ``jobs > 1`` (progress is reported per finished chunk)."""
+
+
+def _chunk(args: tuple[CellConfig, int, int, str]) -> VerifyReport:
+    config, seed, n, method = args
+    return verify_random(config, n, seed, method=method)
+
+
+def merge(reports: list[VerifyReport], cell: str, method: str) -> VerifyReport:
+    """One report of several runs over disjoint seed ranges (failures in seed order)."""
+    rep = VerifyReport(cell=cell, method=method)
+    for r in reports:
+        rep.scenarios += r.scenarios
+        rep.commands += r.commands
+        rep.collisions += r.collisions
+        rep.collision_scenarios += r.collision_scenarios
+        rep.invariant_violations += r.invariant_violations
+        rep.stalls += r.stalls
+        rep.failed_commands += r.failed_commands
+        rep.deadlock_failures += r.deadlock_failures
+        rep.min_clearance_m = min(rep.min_clearance_m, r.min_clearance_m)
+        rep.sim_s += r.sim_s
+        rep.failures.extend(r.failures)
+    rep.failures.sort(key=lambda f: int(f["seed"]))
+    if rep.failures:
+        first = rep.failures[0]
+        rep.first_failure_seed = int(first["seed"])
+        rep.first_failure = str(first["what"])
+    return rep
+
+
 def verify_random(
     config: CellConfig,
     scenarios: int,
@@ -226,8 +259,15 @@ def verify_random(
     method: str = "allocation",
     cell: CellModel | None = None,
     progress: Any = None,
+    jobs: int = 1,
 ) -> VerifyReport:
-    """Run ``scenarios`` random scenarios (seeds ``seed``, ``seed + 1``, ...) with ``method``."""
+    """Run ``scenarios`` random scenarios (seeds ``seed``, ``seed + 1``, ...) with ``method``.
+
+    ``jobs > 1`` runs chunks of CHUNK seeds in that many worker processes (each scenario is
+    independent and deterministic in its seed, so the totals are those of one process).
+    """
+    if jobs > 1:
+        return _verify_parallel(config, scenarios, seed, method, progress, jobs)
     cell = cell or CellModel(config)
     gen = ScenarioGenerator(cell)
     rep = VerifyReport(cell=config.name, method=method)
@@ -267,5 +307,25 @@ def verify_random(
                 rep.first_failure = what
         if progress is not None:
             progress(i + 1, rep)
+    rep.wall_s = time.perf_counter() - t0
+    return rep
+
+
+def _verify_parallel(
+    config: CellConfig, scenarios: int, seed: int, method: str, progress: Any, jobs: int
+) -> VerifyReport:
+    t0 = time.perf_counter()
+    tasks = [
+        (config, s, min(CHUNK, seed + scenarios - s), method)
+        for s in range(seed, seed + scenarios, CHUNK)
+    ]
+    done: list[VerifyReport] = []
+    ctx = multiprocessing.get_context("spawn")  # no inherited event loops or caches
+    with ctx.Pool(jobs) as pool:
+        for r in pool.imap_unordered(_chunk, tasks):
+            done.append(r)
+            if progress is not None:
+                progress(sum(d.scenarios for d in done), merge(done, config.name, method))
+    rep = merge(done, config.name, method)
     rep.wall_s = time.perf_counter() - t0
     return rep

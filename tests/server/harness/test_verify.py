@@ -113,3 +113,14 @@ def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
     ):
         assert key in out
     assert code == 0 and out["collisions"] == 0
+
+
+def test_worker_processes_give_the_totals_of_one_process(paper_cell) -> None:  # type: ignore[no-untyped-def]
+    """``--jobs``: seed chunks in worker processes add up to the single-process run."""
+    one = verify_random(paper_cell.config, 12, 500, method="allocation", cell=paper_cell)
+    two = verify_random(paper_cell.config, 12, 500, method="allocation", jobs=2)
+    a, b = one.as_json(), two.as_json()
+    for key in ("scenarios", "commands", "collisions", "invariant_violations", "stalls"):
+        assert a[key] == b[key], key
+    assert a["min_clearance_mm"] == b["min_clearance_mm"]
+    assert a["failure_seeds"] == b["failure_seeds"]
