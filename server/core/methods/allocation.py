@@ -283,7 +283,8 @@ class Allocation(Method):
     def _plan_step_aside(self, arm: int, need_all: IntArray) -> StepAside | None:
         """The step-aside of ``arm`` that frees the most of what it holds of ``need_all``:
         an axis step of the tool (paper §5) or, when none frees everything, a step back along
-        a joint line toward home if that leaves less in the way."""
+        a joint line toward home or to a sampled pose that frees everything; else the best
+        partial axis step."""
         p = self.planner
         rec = p.arms[arm]
         if rec.q is None:
@@ -308,10 +309,8 @@ class Allocation(Method):
         if best is not None and best.frees_all:
             return best
         home = self._toward_home(arm, need_all)
-        if home is not None and (best is None or home.left < best.left):
-            best = home
-        if best is not None and best.frees_all:
-            return best
+        if home is not None and home.frees_all:
+            return home  # partial steps along a joint line only crawl: taken when they free all
         sampled = self._sampled_pose(arm, need_all)
         if sampled is not None:
             return sampled
