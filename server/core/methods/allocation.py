@@ -24,7 +24,6 @@ Which arm steps aside:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -34,8 +33,13 @@ from protocol.commands import PtpMove
 from server.core import intsets
 from server.core.events import Action, Notify, Waiting
 from server.core.methods.base import Decision, Method
-from server.core.paths import PathError, PathSweep
-from server.core.trapezoid import move_duration
+from server.core.methods.step_aside import (
+    StepAside,
+    StepAsideSearch,
+    free_prefix,
+    prefix_sweep,
+)
+from server.core.paths import PathSweep
 
 if TYPE_CHECKING:
     from server.core.planner import ArmRecord
@@ -43,59 +47,13 @@ if TYPE_CHECKING:
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
 
-STEP_DIRECTIONS: tuple[tuple[float, float, float], ...] = (
-    (1.0, 0.0, 0.0),
-    (-1.0, 0.0, 0.0),
-    (0.0, 1.0, 0.0),
-    (0.0, -1.0, 0.0),
-    (0.0, 0.0, 1.0),
-    (0.0, 0.0, -1.0),
-)
-"""Step-aside directions: the six axis directions of W (paper §5, Fig. 13)."""
-STEP_DISTANCES = tuple(0.025 * k for k in range(1, 17))
-"""Candidate step-aside distances (m): 25 mm to 400 mm in element-sized steps."""
 MIN_WP_TRAVEL = 0.01
 """A waiting position closer than this (m, largest link-sphere travel) is not worth a move."""
-SAMPLED_POSES = 256
-"""Joint-space samples the last-resort step-aside search tries (half near the arm's pose)."""
-SAMPLED_SWEEPS = 8
-"""Joint lines swept at most for the sampled poses that free everything, nearest first."""
-SAMPLE_SEED = 20_130_601
-"""Seed of the sampled step-aside search (deterministic: same cell state, same plan)."""
 PLAN_CACHE = 64
 """Step-aside plans remembered (per unchanged cell state; see ``plan_step_aside``)."""
 MAX_STEP_ASIDES = 6
 """Step-asides made for the same waiting commands before the deadlock is reported as
 unresolved (the waiting arms say so) instead of moving the other arm again and again."""
-
-
-def prefix_sweep(sweep: PathSweep, w: int) -> PathSweep:
-    """The part of ``sweep`` from its start to sample ``w`` (segments 0 .. w-1)."""
-    keep = sweep.first_segment <= w - 1
-    return PathSweep(
-        sweep.model,
-        sweep.q[: w + 1],
-        sweep.s[: w + 1] / max(float(sweep.s[w]), 1e-12),
-        sweep.tool_xyz[: w + 1],
-        sweep.elements[keep],
-        sweep.first_segment[keep],
-        np.minimum(sweep.last_segment[keep], w - 1),
-        float(np.linalg.norm(sweep.tool_xyz[w] - sweep.tool_xyz[0])),
-        sweep.segment_chord[:w],
-    )
-
-
-@dataclass(frozen=True)
-class StepAside:
-    """A chosen step-aside: the arm, the move, its sweep and expected duration (s)."""
-
-    arm: int
-    move: PtpMove
-    sweep: PathSweep
-    duration: float
-    frees_all: bool
-    left: int = 0
-    """Elements the waiters need that the arm still occupies where the step-aside ends."""
 
 
 class Allocation(Method):
@@ -117,8 +75,16 @@ class Allocation(Method):
         self.idle_grace_s = idle_grace_s
         self._step_count: dict[tuple[str, ...], int] = {}
         self._plans: dict[tuple[object, ...], StepAside | None] = {}
+        self._search: StepAsideSearch | None = None
         self._unresolved: dict[tuple[str, ...], float] = {}
         """Deadlocks (by their waiting heads) no step-aside resolves, with the time (s) since."""
+
+    @property
+    def search(self) -> StepAsideSearch:
+        """The step-aside search over this method's planner (made on first use)."""
+        if self._search is None or self._search.planner is not self.planner:
+            self._search = StepAsideSearch(self.planner)
+        return self._search
 
     # ------------------------------------------------------------------ release
     def decide(
@@ -142,12 +108,8 @@ class Allocation(Method):
 
     @staticmethod
     def waiting_position(sweep: PathSweep, blocked: npt.NDArray[np.bool_]) -> int:
-        """Index of the WP sample: the last one reachable through free elements only (0: none).
-
-        The first segment meeting a blocked element is ``b``; samples 0 .. b are reachable
-        with segments 0 .. b-1, all free, so the WP is sample ``b``.
-        """
-        return int(np.min(sweep.first_segment[blocked]))
+        """Index of the WP sample: the last one reachable through free elements only (0: none)."""
+        return free_prefix(sweep, blocked)
 
     # ----------------------------------------------------------------- deadlock
     def wait_for_graph(self, now: float) -> dict[int, tuple[int, ...]]:
@@ -226,230 +188,11 @@ class Allocation(Method):
         if len(self._plans) >= PLAN_CACHE:
             self._plans.clear()
         if retreat:
-            plan = self._plan_retreat(arm, waiters)
+            plan = self.search.retreat(arm, waiters, self.waiters_need(waiters))
         else:
-            plan = self._plan_step_aside(arm, self.waiters_need(waiters))
+            plan = self.search.plan(arm, self.waiters_need(waiters))
         self._plans[key] = plan
         return plan
-
-    def _plan_retreat(self, blocker: int, waiters: list[int]) -> StepAside | None:
-        """A waiter's step-aside that clears one of the blocker's ways out (the blocker steps
-        aside next): the quickest that leaves none of the way's elements occupied."""
-        best: StepAside | None = None
-        for way in self._blocked_ways(blocker, self.waiters_need(waiters)):
-            for w in waiters:
-                plan = self._plan_step_aside(w, way)
-                if plan is None or not plan.frees_all:
-                    continue
-                if best is None or plan.duration < best.duration:
-                    best = plan
-        return best
-
-    def _axis_candidates(self, arm: int, need_all: IntArray) -> list[tuple[int, float, FloatArray]]:
-        """Axis steps of ``arm``'s tool: ``(needed elements left, duration s, q)``, best first.
-
-        Ranked by rest occupancy (cheap: IK + occupancy); the caller sweeps the best ones.
-        """
-        p = self.planner
-        rec = p.arms[arm]
-        assert rec.q is not None
-        cell = p.cell
-        kin = cell.arms[arm].kin
-        X0 = kin.fk(rec.q)
-        timing = p.timing
-        candidates: list[tuple[int, float, float, FloatArray]] = []
-        for di, d in enumerate(STEP_DIRECTIONS):
-            seed = rec.q
-            for dist in STEP_DISTANCES:
-                X = X0.copy()
-                X[:3, 3] = X0[:3, 3] + dist * np.asarray(d)
-                res = kin.ik(X, seed)
-                if res.q is None:
-                    break
-                seed = res.q
-                if cell.ews_violation(arm, kin.sphere_centres(res.q)) is not None:
-                    break
-                rest = cell.occupancy(arm, res.q)
-                # judged against everything the waiters need, not only what the arm holds
-                # now: a place back on their way must not count as freeing it
-                left = int(intsets.intersect(rest, need_all).size)
-                dur = move_duration(dist, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
-                candidates.append((left, dur, float(di), res.q))
-                if left == 0:
-                    break
-        candidates.sort(key=lambda c: (c[0], c[1], c[2]))
-        return [(left, dur, q) for left, dur, _kind, q in candidates]
-
-    def _plan_step_aside(self, arm: int, need_all: IntArray) -> StepAside | None:
-        """The step-aside of ``arm`` that frees the most of what it holds of ``need_all``:
-        an axis step of the tool (paper §5) or, when none frees everything, a step back along
-        a joint line toward home or to a sampled pose that frees everything; else the best
-        partial axis step."""
-        p = self.planner
-        rec = p.arms[arm]
-        if rec.q is None:
-            return None
-        cell = p.cell
-        now_left = int(intsets.intersect(p.table.of(arm), need_all).size)
-        if now_left == 0:
-            return None
-        best: StepAside | None = None
-        for left, dur, q_t in self._axis_candidates(arm, need_all):
-            if left >= now_left:
-                break  # frees nothing: pointless
-            try:
-                sw = cell.sweep(arm, rec.q, q_target=q_t, refine_ends=True)
-            except PathError:
-                continue
-            if not p.table.is_free_for(arm, sw.elements):
-                continue
-            move = p.planned_move(rec, q_t, "step_aside", "D")
-            best = StepAside(arm, move, sw, dur, left == 0, left)
-            break
-        if best is not None and best.frees_all:
-            return best
-        home = self._toward_home(arm, need_all)
-        if home is not None and home.frees_all:
-            return home  # partial steps along a joint line only crawl: taken when they free all
-        sampled = self._sampled_pose(arm, need_all)
-        if sampled is not None:
-            return sampled
-        return best
-
-    def _sampled_pose(self, arm: int, need_all: IntArray) -> StepAside | None:
-        """A pose found by sampling joint space that frees everything, reached on a free
-        joint line, or None (the last resort of the step-aside search).
-
-        SAMPLED_POSES configurations (uniform within the joint limits, and near the current
-        one), from a fixed seed: the search is deterministic.  A pose is kept only if it stays
-        in the arm's workspace, puts no link sphere lower than the arm's lowest sphere now or
-        at home (no step-aside dives under the table) and occupies nothing the waiters need;
-        the nearest (largest joint step) whose joint line is free wins.
-        """
-        p = self.planner
-        rec = p.arms[arm]
-        assert rec.q is not None
-        cell = p.cell
-        kin = cell.arms[arm].kin
-        rng = np.random.default_rng(SAMPLE_SEED + arm)
-        lo = np.maximum(kin.q_lower, -np.pi)
-        hi = np.minimum(kin.q_upper, np.pi)
-        n = SAMPLED_POSES // 2
-        wide = rng.uniform(lo, hi, size=(n, kin.nq))
-        near = np.clip(rec.q + rng.normal(0.0, 0.6, size=(n, kin.nq)), lo, hi)
-        qs = np.concatenate([near, wide])
-        centres, _tool, _det = kin.path_geometry(qs)
-        now_c, _t, _d = kin.path_geometry(np.stack([rec.q, cell.arms[arm].home_q]))
-        z_min = float(now_c[:, :, 2].min()) - 1e-6
-        ok = centres[:, :, 2].min(axis=1) >= z_min
-        step = np.abs(qs - rec.q).max(axis=1)
-        found: list[tuple[float, int]] = []
-        r = kin.lms.radius
-        for i in np.flatnonzero(ok)[np.argsort(step[ok], kind="stable")].tolist():
-            if cell.ews_violation(arm, centres[i]) is not None:
-                continue
-            occ = cell.common_only(cell.grid.occupied(centres[i], r))
-            if intsets.intersect(occ, need_all).size:
-                continue
-            found.append((float(step[i]), i))
-            if len(found) >= SAMPLED_SWEEPS:
-                break
-        timing = p.timing
-        for _step, i in found:
-            try:
-                sw = cell.sweep(arm, rec.q, q_target=qs[i], joint_line=True, refine_ends=True)
-            except PathError:
-                continue
-            if not p.table.is_free_for(arm, sw.elements):
-                continue
-            dur = move_duration(sw.length, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
-            move = p.planned_move(rec, sw.q[-1], "step_aside", "D")
-            return StepAside(arm, move, sw, dur, True, 0)
-        return None
-
-    def _blocked_ways(self, arm: int, need_all: IntArray) -> list[IntArray]:
-        """Elements of ``arm``'s ways out that would free ``need_all`` but are held by others:
-        its joint lines home and its (at most three) best axis steps that free everything."""
-        p = self.planner
-        rec = p.arms[arm]
-        if rec.q is None:
-            return []
-        ways = [sw.elements for sw in self._home_lines(arm)]
-        for left, _dur, q_t in self._axis_candidates(arm, need_all)[:3]:
-            if left > 0:
-                break
-            try:
-                ways.append(p.cell.sweep(arm, rec.q, q_target=q_t, refine_ends=True).elements)
-            except PathError:
-                continue
-        return ways
-
-    def _home_lines(self, arm: int) -> list[PathSweep]:
-        """Joint-space lines from where ``arm`` stands toward its home pose, valid ones only.
-
-        Three targets: the home pose itself; the arm folded back (every joint but the first at
-        its home angle, the base keeps its heading); the base turned home (first joint only).
-        A line that leaves the arm's workspace is left out; folding first often keeps an arm
-        reaching across the cell clear of the other arm's own workspace.
-        """
-        p = self.planner
-        rec = p.arms[arm]
-        assert rec.q is not None
-        cell = p.cell
-        home_q = cell.arms[arm].home_q
-        fold = rec.q.copy()
-        fold[1:] = home_q[1:]
-        turn = rec.q.copy()
-        turn[0] = home_q[0]
-        lines: list[PathSweep] = []
-        for target in (home_q, fold, turn):
-            if float(np.max(np.abs(target - rec.q))) < 1e-6:
-                continue
-            try:
-                lines.append(
-                    cell.sweep(arm, rec.q, q_target=target, joint_line=True, refine_ends=True)
-                )
-            except PathError:
-                continue
-        return lines
-
-    def _toward_home(self, arm: int, need_all: IntArray) -> StepAside | None:
-        """A step back along a joint-space line toward the arm's home pose, or None.
-
-        Axis steps of the tool cannot free a way an arm blocks with its whole body (an arm
-        reaching across the cell, a big arm beside a small one); the cell keeps the home pose
-        clear, and the joint line to it is what ``goHome`` does.  Of the samples of the lines
-        of :meth:`_home_lines` (within their free parts), the one that leaves the fewest
-        needed elements, soonest, is chosen.
-        """
-        p = self.planner
-        rec = p.arms[arm]
-        assert rec.q is not None
-        cell = p.cell
-        now_left = int(intsets.intersect(p.table.of(arm), need_all).size)
-        timing = p.timing
-        best: tuple[int, float, PathSweep, int] | None = None
-        for sw in self._home_lines(arm):
-            blocked = p.table.blocked_elements(arm, sw.elements)
-            w_max = sw.segments if not np.any(blocked) else self.waiting_position(sw, blocked)
-            travel = np.concatenate(
-                ([0.0], np.cumsum(np.linalg.norm(np.diff(sw.tool_xyz, axis=0), axis=1)))
-            )
-            for w in range(1, w_max + 1):
-                left = int(intsets.intersect(cell.occupancy(arm, sw.q[w]), need_all).size)
-                dur = move_duration(
-                    float(travel[w]), timing.max_speed_mm_s * 1e-3, timing.accel_time_s
-                )
-                if best is None or (left, dur) < (best[0], best[1]):
-                    best = (left, dur, sw, w)
-                if left == 0:
-                    break
-        if best is None or best[0] >= now_left:
-            return None
-        left, dur, sw, w = best
-        part = sw if w == sw.segments else prefix_sweep(sw, w)
-        move = p.planned_move(rec, part.q[-1], "step_aside", "D")
-        return StepAside(arm, move, part, dur, left == 0, left)
 
     def resolve(self, now: float, out: list[Action]) -> bool:
         """Break a deadlock by one step-aside; True if a motion was released."""

@@ -20,8 +20,9 @@ import numpy.typing as npt
 
 from protocol.commands import PtpMove
 from server.core import intsets
-from server.core.methods.allocation import Allocation, prefix_sweep
+from server.core.methods.allocation import Allocation
 from server.core.methods.base import Decision
+from server.core.methods.step_aside import prefix_sweep
 from server.core.paths import PathError, PathSweep
 
 if TYPE_CHECKING:

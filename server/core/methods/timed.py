@@ -37,9 +37,9 @@ import numpy.typing as npt
 
 from protocol.commands import Dwell, Gripper, PtpMove, TaskEnd
 from server.core import intsets
-from server.core.methods.allocation import prefix_sweep
 from server.core.methods.base import Decision
 from server.core.methods.lookahead import Lookahead
+from server.core.methods.step_aside import prefix_sweep
 from server.core.paths import PathSweep
 from server.core.trapezoid import move_duration
 

@@ -21,6 +21,7 @@ from server.core.events import (
     Waiting,
 )
 from server.core.methods import Allocation, Interlock, NoAvoidance, make_method
+from server.core.methods.step_aside import StepAsideSearch
 from server.core.planner import Planner
 from tests.server.core.conftest import q_at
 from tests.server.core.ideal_controller import IdealCell
@@ -381,7 +382,7 @@ def test_an_unresolvable_deadlock_is_planned_once_not_every_tick(  # type: ignor
         calls.append(arm)
         return None
 
-    monkeypatch.setattr(Allocation, "_plan_step_aside", no_plan)
+    monkeypatch.setattr(StepAsideSearch, "plan", no_plan)
     p = Planner(paper_cell, Allocation())
     q = {"arm1": q_at(paper_cell, "arm1", C11), "arm2": q_at(paper_cell, "arm2", C21)}
     ic = IdealCell(paper_cell, p, q)
