@@ -187,15 +187,13 @@ class _Refiner:
             det = np.insert(det, at, dm)
         jump = np.max(np.abs(q[1:] - q[:-1]), axis=1)
         bad = np.flatnonzero(jump > MAX_JOINT_STEP)
-        if bad.size == 0:
-            return self.refine_ends(q, s, centres, tool, det)
         if bad.size:
             j = int(bad[0])
             raise PathError(
                 f"joint jump of {math.degrees(float(jump[j])):.0f} deg near "
                 f"s = {s[j]:.2f}: the path crosses a singularity or flips branch"
             )
-        return q, s, centres, tool, det
+        return self.refine_ends(q, s, centres, tool, det)
 
     def refine_ends(
         self, q: FloatArray, s: FloatArray, centres: FloatArray, tool: FloatArray, det: FloatArray

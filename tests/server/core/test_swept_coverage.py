@@ -119,10 +119,12 @@ def _check_coverage(cell: CellModel, arm: int, sw: PathSweep, dense: Dense) -> i
     return checked
 
 
+@pytest.mark.parametrize("refine_ends", [False, True])
 @pytest.mark.parametrize("arm", [0, 1])
-def test_random_moves_are_covered(cell: CellModel, arm: int) -> None:
+def test_random_moves_are_covered(cell: CellModel, arm: int, refine_ends: bool) -> None:
+    """Both sweeps the planner reserves: plain, and refined at both ends (step-asides)."""
     model = cell.arms[arm].path_model
-    rng = np.random.default_rng(1000 + 10 * arm + (model == "joint"))
+    rng = np.random.default_rng(1000 + 10 * arm + (model == "joint") + 100 * refine_ends)
     kin = cell.arms[arm].kin
     accepted = 0
     for _attempt in range(200):
@@ -131,7 +133,7 @@ def test_random_moves_are_covered(cell: CellModel, arm: int) -> None:
             continue
         X1 = _random_pose(rng, arm)
         try:
-            sw = cell.sweep(arm, start.q, X_target=X1)
+            sw = cell.sweep(arm, start.q, X_target=X1, refine_ends=refine_ends)
         except PathError:
             continue  # unreachable, branch flip or out of workspace: nothing is released
         assert sw.model == model
@@ -207,3 +209,27 @@ def test_linear_path_across_the_wrist_singularity_refused(roll_R: float) -> None
     joint = _cell("joint")
     sw = joint.sweep(0, q_a, q_target=q_b)
     assert _check_coverage(joint, 0, sw, _dense_joint(joint, 0, sw)) > 0
+
+
+def test_refined_ends_shrink_what_a_departure_reserves_around_the_start() -> None:
+    """An arm standing right beside another's reservation must be able to leave: the refined
+    sweep's first segment reserves far less around the start pose than the plain one (whose
+    spheres are inflated by half a 25 mm segment), and nothing of the plain sweep's path is
+    lost (same end, elements of the refined sweep within the plain one's plus the margin)."""
+    cell = _cell("linear")
+    kin = cell.arms[0].kin
+    poses = [tool_pose_mm_deg(*p) for _, p in TABLE3["arm1"]]
+    q = kin.ik(poses[0], SEED).q
+    assert q is not None
+    for X in poses[1:]:  # the first move that starts inside the common workspace
+        plain = cell.sweep(0, q, X_target=X)
+        if np.any(plain.first_segment == 0):
+            break
+        q = plain.q[-1]
+    fine = cell.sweep(0, q, X_target=X, refine_ends=True)
+    assert fine.segments == plain.segments + 4
+    np.testing.assert_allclose(fine.q[-1], plain.q[-1])
+    first_plain = plain.elements[plain.first_segment == 0]
+    first_fine = fine.elements[fine.first_segment == 0]
+    assert first_fine.size < first_plain.size
+    assert set(first_fine.tolist()) <= set(first_plain.tolist())
