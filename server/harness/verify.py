@@ -224,9 +224,19 @@ CHUNK = 10
 """Scenarios per worker task when ``jobs > 1`` (progress is reported per finished chunk)."""
 
 
+_worker_cell: dict[str, CellModel] = {}
+"""A worker process's cell model, built once (a UR cell takes 0.7 s) and kept with its caches,
+as a one-process run keeps its own."""
+
+
 def _chunk(args: tuple[CellConfig, int, int, str]) -> VerifyReport:
     config, seed, n, method = args
-    return verify_random(config, n, seed, method=method)
+    key = config.model_dump_json()
+    cell = _worker_cell.get(key)
+    if cell is None:
+        _worker_cell.clear()
+        cell = _worker_cell[key] = CellModel(config)
+    return verify_random(config, n, seed, method=method, cell=cell)
 
 
 def merge(reports: list[VerifyReport], cell: str, method: str) -> VerifyReport:
