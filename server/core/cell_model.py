@@ -25,12 +25,24 @@ from robots.frames import MM
 from server.core import intsets
 from server.core.grid import VoxelGrid
 from server.core.kinematics import ArmKinematics
-from server.core.paths import PathError, PathSweep, sweep_joint, sweep_linear, sweep_rest
+from server.core.paths import (
+    SWEEP_MARGIN,
+    PathError,
+    PathSweep,
+    sweep_joint,
+    sweep_linear,
+    sweep_rest,
+)
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
+STANDING_MARGIN = SWEEP_MARGIN
+"""Around an arm that ended a motion, the held elements within this much (m) more than its
+sphere radius are kept: controllers end a few µm off the modelled pose (their IK tolerance)
+and a grazed element can flip over that; every sweep reserved at least this much around its
+end pose (``Planner._standing_keep``)."""
 OCCUPANCY_CACHE = 64
 """Configurations per arm whose occupancy is kept (oldest dropped first)."""
 SWEEP_CACHE = 64
@@ -164,6 +176,16 @@ class CellModel:
             self._occ_cache.pop(next(iter(self._occ_cache)))
         self._occ_cache[key] = occ
         return occ
+
+    def standing_shell(
+        self, arm: int, q: FloatArray, centres: FloatArray | None = None
+    ) -> IntArray:
+        """Common elements within STANDING_MARGIN more than the sphere radius of arm ``arm``
+        standing at ``q`` (``centres``: its sphere centres, W, m, when known): the most an arm
+        that ends a motion there keeps reserved (see ``Planner._standing_keep``)."""
+        kin = self.arms[arm].kin
+        c = kin.sphere_centres(q) if centres is None else centres
+        return self.common_only(self.grid.occupied(c, kin.lms.radius + STANDING_MARGIN))
 
     def _ews_bad(self, arm: int, centres: FloatArray) -> BoolArray:
         """Mask (others, n): sphere ``i`` (of ``centres`` (n, 3), W, m) reaches into the EWS of

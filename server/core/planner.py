@@ -60,7 +60,7 @@ from server.core.events import (
     TaskDone,
     Waiting,
 )
-from server.core.paths import SWEEP_MARGIN, PathError, PathSweep
+from server.core.paths import PathError, PathSweep
 from server.core.probe import OccupancyProbe
 from server.core.reservations import ReservationTable
 
@@ -78,9 +78,6 @@ not where the planner thinks (checked together with the reservation itself)."""
 DISAGREE_LIMIT = 3
 """Consecutive feedback reports outside the reservation before the arm is declared in fault
 (one late or reordered report is not enough)."""
-STANDING_MARGIN = SWEEP_MARGIN
-"""Around an arm that ended a motion, the held elements within this much more (m) than its
-sphere radius are kept (the controller's µm end error; see ``Planner._standing_keep``)."""
 FROZEN_EPS_RAD = 1e-7
 """Largest joint change (rad, max-norm) between two reports that still counts as *no change*.
 A stuck link or encoder repeats the same numbers exactly; a moving arm changes by orders of
@@ -297,7 +294,7 @@ class Planner:
 
     def _standing_keep(self, arm: int, q: FloatArray) -> IntArray:
         """What an arm that ended a motion at (modelled) ``q`` keeps: its occupancy there and,
-        of what it holds, the elements within STANDING_MARGIN more.
+        of what it holds, its standing shell (:meth:`CellModel.standing_shell`, 0.5 mm more).
 
         The controller ends a few µm (its IK tolerance) from the modelled end; an element
         grazed by a sphere can flip in or out over that.  The end segment of the sweep reserved
@@ -305,11 +302,7 @@ class Planner:
         always possible and covers the difference.
         """
         occ = self.cell.occupancy(arm, q)
-        kin = self.cell.arms[arm].kin
-        shell = self.cell.common_only(
-            self.cell.grid.occupied(kin.sphere_centres(q), kin.lms.radius + STANDING_MARGIN)
-        )
-        held = intsets.intersect(shell, self.table.of(arm))
+        held = intsets.intersect(self.cell.standing_shell(arm, q), self.table.of(arm))
         return intsets.union(occ, held)
 
     def motion_failed(

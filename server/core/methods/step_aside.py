@@ -131,9 +131,11 @@ class StepAsideSearch:
                 seed = res.q
                 if cell.ews_violation(arm, kin.sphere_centres(res.q)) is not None:
                     break
-                rest = cell.occupancy(arm, res.q)
                 # judged against everything the waiters need, not only what the arm holds
-                # now: a place back on their way must not count as freeing it
+                # now (a place back on their way must not count as freeing it), by the most it
+                # will keep there (its standing shell): never less than it will hold, so each
+                # partial step-aside leaves strictly less in the way and none undoes another
+                rest = cell.standing_shell(arm, res.q)
                 left = int(intsets.intersect(rest, need_all).size)
                 dur = move_duration(dist, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
                 candidates.append((left, dur, float(di), res.q))
@@ -206,11 +208,10 @@ class StepAsideSearch:
         ok = centres[:, :, 2].min(axis=1) >= z_min
         step = np.abs(qs - rec.q).max(axis=1)
         found: list[tuple[float, int]] = []
-        r = kin.lms.radius
         for i in np.flatnonzero(ok)[np.argsort(step[ok], kind="stable")].tolist():
             if cell.ews_violation(arm, centres[i]) is not None:
                 continue
-            occ = cell.common_only(cell.grid.occupied(centres[i], r))
+            occ = cell.standing_shell(arm, qs[i], centres[i])
             if intsets.intersect(occ, need_all).size:
                 continue
             found.append((float(step[i]), i))
@@ -296,7 +297,7 @@ class StepAsideSearch:
             blocked = p.table.blocked_elements(arm, sw.elements)
             w_max = sw.segments if not np.any(blocked) else free_prefix(sw, blocked)
             for w in range(1, w_max + 1):
-                if intsets.intersect(cell.occupancy(arm, sw.q[w]), need_all).size:
+                if intsets.intersect(cell.standing_shell(arm, sw.q[w]), need_all).size:
                     continue
                 travel = np.linalg.norm(np.diff(sw.tool_xyz[: w + 1], axis=0), axis=1).sum()
                 dur = move_duration(

@@ -83,6 +83,9 @@ def test_the_other_cells_scenarios_are_clean(cell_name: str, n: int, seed: int) 
         # two waiting arms side by side: any departure seemed to touch the other (half-chord
         # inflation of the first segment); step-asides are refined at both ends
         ("paper", 276),
+        # partial axis steps judged by plain occupancy against a held set with its 0.5 mm
+        # standing shell: 25 mm out and back three times, then a deadlock failure
+        ("paper", 292),
         # a UR5 beside a UR3: its way home starts in the waiter's elements; the waiter retreats
         ("ur_pair", 9),
         # not a stall: an arm standing after a step-aside, 6e-7 rad from its modelled end, had
