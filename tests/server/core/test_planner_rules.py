@@ -9,6 +9,7 @@ from clients.scenarios.table3 import table3_program
 from protocol.commands import Dwell, Gripper, PtpMove, TaskEnd
 from robots.frames import tool_pose_mm_deg
 from server.core.arm_state import IllegalTransition, transition
+from server.core.cell_model import CellModel
 from server.core.events import (
     Accepted,
     Done,
@@ -227,8 +228,9 @@ def test_table3_completes_every_command(paper_cell, method) -> None:  # type: ig
     assert ic.invariant_failures == []
 
 
-def test_deadlock_with_idle_arm_is_resolved_by_step_aside(paper_cell) -> None:  # type: ignore[no-untyped-def]
-    """arm2 parks at C22 (in the middle) and has nothing more to do; arm1 needs that place."""
+def _park_arm2_in_arm1s_way(paper_cell: CellModel) -> tuple[Planner, IdealCell]:
+    """arm2 parks at C22 (in the middle) with nothing more to do; then arm1 is sent to C12,
+    through that place: the deadlock of case (2)."""
     p = Planner(paper_cell, Allocation())
     q = {"arm1": q_at(paper_cell, "arm1", C11), "arm2": q_at(paper_cell, "arm2", C21)}
     ic = IdealCell(paper_cell, p, q)
@@ -236,6 +238,12 @@ def test_deadlock_with_idle_arm_is_resolved_by_step_aside(paper_cell) -> None:  
     ic.submit("arm2", move("b", C22))
     ic.run(t_max=20.0)
     ic.submit("arm1", move("a", C12))
+    return p, ic
+
+
+def test_deadlock_with_idle_arm_is_resolved_by_step_aside(paper_cell) -> None:  # type: ignore[no-untyped-def]
+    """arm2 parks at C22 (in the middle) and has nothing more to do; arm1 needs that place."""
+    p, ic = _park_arm2_in_arm1s_way(paper_cell)
     ic.run(t_max=60.0)
     assert "a" in ic.completed["arm1"], "deadlock left unresolved"
     assert p.stats.step_asides >= 1
@@ -355,13 +363,7 @@ def test_unresolved_deadlock_is_reported_once_and_step_asides_are_capped(  # typ
     import server.core.methods.allocation as allocation_module
 
     monkeypatch.setattr(allocation_module, "MAX_STEP_ASIDES", 0)
-    p = Planner(paper_cell, Allocation())
-    q = {"arm1": q_at(paper_cell, "arm1", C11), "arm2": q_at(paper_cell, "arm2", C21)}
-    ic = IdealCell(paper_cell, p, q)
-    ic.start()
-    ic.submit("arm2", move("b", C22))
-    ic.run(t_max=20.0)
-    ic.submit("arm1", move("a", C12))
+    p, ic = _park_arm2_in_arm1s_way(paper_cell)
     ic.run(t_max=40.0)
     assert p.stats.step_asides == 0, "the cap must stop step-asides"
     unresolved = [
@@ -383,13 +385,7 @@ def test_an_unresolvable_deadlock_is_planned_once_not_every_tick(  # type: ignor
         return None
 
     monkeypatch.setattr(StepAsideSearch, "plan", no_plan)
-    p = Planner(paper_cell, Allocation())
-    q = {"arm1": q_at(paper_cell, "arm1", C11), "arm2": q_at(paper_cell, "arm2", C21)}
-    ic = IdealCell(paper_cell, p, q)
-    ic.start()
-    ic.submit("arm2", move("b", C22))
-    ic.run(t_max=20.0)
-    ic.submit("arm1", move("a", C12))
+    _p, ic = _park_arm2_in_arm1s_way(paper_cell)
     ic.run(t_max=40.0)
     assert "a" not in ic.completed["arm1"]
     # planned for the step-aside and for a waiter's retreat, once each per way: a handful
@@ -411,14 +407,8 @@ def test_an_unresolved_deadlock_fails_the_waiting_command_after_the_bound(  # ty
     import server.core.methods.allocation as allocation_module
 
     monkeypatch.setattr(allocation_module, "MAX_STEP_ASIDES", 0)
-    p = Planner(paper_cell, Allocation())
     limit = paper_cell.config.timing.deadlock_fail_s
-    q = {"arm1": q_at(paper_cell, "arm1", C11), "arm2": q_at(paper_cell, "arm2", C21)}
-    ic = IdealCell(paper_cell, p, q)
-    ic.start()
-    ic.submit("arm2", move("b", C22))
-    ic.run(t_max=20.0)
-    ic.submit("arm1", move("a", C12))
+    p, ic = _park_arm2_in_arm1s_way(paper_cell)
     ic.submit("arm1", Dwell("after", 0.2))
 
     def unresolved() -> list[Waiting]:
