@@ -74,8 +74,7 @@ class StepAside:
     sweep: PathSweep
     duration: float
     frees_all: bool
-    left: int = 0
-    """Elements the waiters need that the arm still occupies where the step-aside ends."""
+    """Where it ends, the arm occupies nothing the waiters need."""
 
 
 def free_prefix(sweep: PathSweep, blocked: npt.NDArray[np.bool_]) -> int:
@@ -168,7 +167,7 @@ class StepAsideSearch:
             if not p.table.is_free_for(arm, sw.elements):
                 continue
             move = p.planned_move(rec, q_t, "step_aside", "D")
-            best = StepAside(arm, move, sw, dur, left == 0, left)
+            best = StepAside(arm, move, sw, dur, left == 0)
             break
         if best is not None and best.frees_all:
             return best
@@ -227,7 +226,7 @@ class StepAsideSearch:
                 continue
             dur = move_duration(sw.length, timing.max_speed_mm_s * 1e-3, timing.accel_time_s)
             move = p.planned_move(rec, sw.q[-1], "step_aside", "D")
-            return StepAside(arm, move, sw, dur, True, 0)
+            return StepAside(arm, move, sw, dur, True)
         return None
 
     def _blocked_ways(self, arm: int, need_all: IntArray) -> list[IntArray]:
@@ -311,4 +310,4 @@ class StepAsideSearch:
         dur, sw, w = best
         part = sw if w == sw.segments else prefix_sweep(sw, w)
         move = p.planned_move(rec, part.q[-1], "step_aside", "D")
-        return StepAside(arm, move, part, dur, True, 0)
+        return StepAside(arm, move, part, dur, True)
