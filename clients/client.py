@@ -14,14 +14,14 @@ An application (or an observer) talks to the planner over TCP in JSON Lines
 (``async with connect(...) as c`` works as well.)
 
 Units are the wire's: SI, metres and radians, poses ``X_WT`` as 4x4 homogeneous matrices (m)
-or :class:`~protocol.messages.CarPosWithElbow`.  The only mm/deg entry point is
+or :class:`~cospace.protocol.messages.CarPosWithElbow`.  The only mm/deg entry point is
 :meth:`Client.move_to_pose_mm_deg` (the paper's notation, via
-:func:`robots.frames.tool_pose_mm_deg`).
+:func:`cospace.robots.frames.tool_pose_mm_deg`).
 
 How it works:
 
 - One **reader task** per connection decodes every line the server sends
-  (:func:`protocol.framing.decode_server_message`) and demultiplexes: a reply resolves the
+  (:func:`cospace.protocol.framing.decode_server_message`) and demultiplexes: a reply resolves the
   future of the request it answers (``re``); an event updates the per-command and per-task
   records, then is copied to every event stream.  A line that does not decode, or anything
   unexpected while handling one, is logged and skipped: the reader never dies on server input.
@@ -63,13 +63,13 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from protocol import messages as m
-from protocol.codes import ReturnId, code_name
-from protocol.convert import X_to_carpos, carpos_to_X, hgmatrix_to_X, q_to_jointpos
-from protocol.errors import ProtocolError
-from protocol.framing import LineDecoder, decode_server_message, encode
-from protocol.limits import MAX_LINE
-from robots.frames import tool_pose_mm_deg
+from cospace.protocol import messages as m
+from cospace.protocol.codes import ReturnId, code_name
+from cospace.protocol.convert import X_to_carpos, carpos_to_X, hgmatrix_to_X, q_to_jointpos
+from cospace.protocol.errors import ProtocolError
+from cospace.protocol.framing import LineDecoder, decode_server_message, encode
+from cospace.protocol.limits import MAX_LINE
+from cospace.robots.frames import tool_pose_mm_deg
 
 __all__ = [
     "DEFAULT_EVENT_BUFFER",
@@ -124,7 +124,7 @@ class CommandError(ClientError):
 class CommandRefused(CommandError):
     """The server answered request ``request_id`` (op ``op``) with ``rc != 0``.
 
-    ``rc``: the integer result code (``protocol.codes.ReturnId``); ``code``: its name
+    ``rc``: the integer result code (``cospace.protocol.codes.ReturnId``); ``code``: its name
     (``unreachable``, ``VALUE_ERR``, ...); ``field``: the offending field as a dotted path
     (``carPoint.carPos``), None when the whole request is at fault; ``reason``: text for people.
     """
@@ -322,7 +322,7 @@ class Client:
     """One session with the planner daemon (see the module docstring).
 
     Create with :func:`connect` / :meth:`Client.connect`.  Attributes after ``hello``:
-    :attr:`session` (the server's :class:`~protocol.messages.SessionInfo`), :attr:`role`,
+    :attr:`session` (the server's :class:`~cospace.protocol.messages.SessionInfo`), :attr:`role`,
     :attr:`arm` (None for an observer of every arm), :attr:`arms` (every arm of the cell).
     """
 
@@ -570,7 +570,7 @@ class Client:
         wait: bool = False,
     ) -> int:
         """PTP move to the paper's notation: (x, y, z) in mm and (roll, pitch, yaw) in degrees,
-        in W, relative to "tool down" (see :func:`robots.frames.tool_pose_mm_deg`)."""
+        in W, relative to "tool down" (see :func:`cospace.robots.frames.tool_pose_mm_deg`)."""
         return await self.movePTPCartesianAbs(
             tool_pose_mm_deg(x, y, z, roll, pitch, yaw), wait=wait
         )
@@ -675,9 +675,9 @@ class Client:
         return carpos_to_X(await self.getFeedbackPosCartesian())
 
     async def getState(self) -> int:
-        """``getState`` bit flags: ``protocol.codes.STATE_SERVO_ON`` (0x01), ``STATE_MOVING``
-        (0x02), ``STATE_ALARMED`` (0x04), ``STATE_BUFFER_FULL`` (0x08), and from the planner
-        ``STATE_RECOVERING`` (0x10: it has not read back every arm's position yet)."""
+        """``getState`` bit flags: ``cospace.protocol.codes.STATE_SERVO_ON`` (0x01),
+        ``STATE_MOVING`` (0x02), ``STATE_ALARMED`` (0x04), ``STATE_BUFFER_FULL`` (0x08), and from
+        the planner ``STATE_RECOVERING`` (0x10: it has not read back every arm's position yet)."""
         return _need(await self.call("getState"), "state", int)
 
     async def getStatus(self) -> m.PlannerStatus:

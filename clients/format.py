@@ -11,16 +11,16 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
-from protocol import messages as m
-from protocol.codes import (
+from cospace.protocol import messages as m
+from cospace.protocol.codes import (
     STATE_ALARMED,
     STATE_BUFFER_FULL,
     STATE_MOVING,
     STATE_RECOVERING,
     STATE_SERVO_ON,
 )
-from protocol.convert import carpos_to_X
-from robots.frames import tool_pose_to_mm_deg
+from cospace.protocol.convert import carpos_to_X
+from cospace.robots.frames import tool_pose_to_mm_deg
 
 _STATE_BITS = (
     (STATE_SERVO_ON, "servo on"),

@@ -7,7 +7,7 @@
 - Planner commands -> requests to a controller: :func:`command_to_request` (the planner sends
   ``movePTPJointAbs`` / ``movePTPCartesianAbs`` / grippers / ``dwell`` downstream).
 - Planner events -> wire events: :func:`event_to_wire`.  ``protocol`` may not import ``server``,
-  so it maps ``server.core.events`` objects **by class name and attributes** (duck typing);
+  so it maps ``cospace.server.core.events`` objects **by class name and attributes** (duck typing);
   ``tests/protocol/test_convert.py`` checks every ``PlannerEvent`` class is covered.
 
 Request ids: the planner's command ids are strings.  :func:`planner_cmd_id` turns a wire id
@@ -23,10 +23,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from protocol import commands as cmds
-from protocol import messages as m
-from protocol.codes import REJECT_RC, ReturnId, code_name
-from protocol.errors import LocalProtocolError, ProtocolError
+from cospace.protocol import commands as cmds
+from cospace.protocol import messages as m
+from cospace.protocol.codes import REJECT_RC, ReturnId, code_name
+from cospace.protocol.errors import LocalProtocolError, ProtocolError
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -232,7 +232,7 @@ PLANNER_EVENT_NAMES: frozenset[str] = frozenset(
         "Fault",
     }
 )
-"""Class names of ``server.core.events.PlannerEvent`` that :func:`event_to_wire` maps."""
+"""Class names of ``cospace.server.core.events.PlannerEvent`` that :func:`event_to_wire` maps."""
 
 
 def event_to_wire(
@@ -241,7 +241,7 @@ def event_to_wire(
     t: float,
     request_ids: Mapping[str, m.RequestId] | None = None,
 ) -> m.EventBase:
-    """The wire event for planner event ``event`` (a ``server.core.events.PlannerEvent``).
+    """The wire event for planner event ``event`` (a ``cospace.server.core.events.PlannerEvent``).
 
     ``arm`` is the arm it concerns and ``t`` the planner time (s).  ``request_ids`` maps planner
     command ids back to the wire ids the application used; unmapped ids are sent as strings.

@@ -2,9 +2,9 @@
 
 - :class:`ProtocolError`: **the peer misbehaved** (malformed JSON, unknown op, a bad field, an
   over-long line, ...).  It carries the result code, the offending field and the reason, and
-  builds the :class:`~protocol.messages.Reply` to send.  Decoders *return* it (a status, not an
-  exception mid-loop); it is still an ``Exception`` so callers may raise it.  ``fatal`` says the
-  session cannot continue (only :class:`LineTooLong` is fatal: the stream position is lost).
+  builds the :class:`~cospace.protocol.messages.Reply` to send.  Decoders *return* it (a status,
+  not an exception mid-loop); it is still an ``Exception`` so callers may raise it.  ``fatal`` says
+  the session cannot continue (only :class:`LineTooLong` is fatal: the stream position is lost).
 - :class:`LocalProtocolError`: **you misused me** (encoding a non-message, a message over the
   line limit, feeding a closed decoder, converting a request that is not a command).  A bug in
   the caller: raised, never sent.
@@ -12,8 +12,8 @@
 
 from __future__ import annotations
 
-from protocol.codes import ReturnId, code_name
-from protocol.messages import Reply, RequestId
+from cospace.protocol.codes import ReturnId, code_name
+from cospace.protocol.messages import Reply, RequestId
 
 _MAX_FIELD = 256
 """Characters of a field path kept in an error (a hostile key may be 64 KiB long)."""

@@ -14,8 +14,8 @@ Reading::
 Writing: ``encode(msg)`` gives one line of UTF-8 JSON terminated by ``"\\n"``.
 
 Every decoder takes one line (bytes or str, without its newline) and returns either a validated,
-frozen message or a :class:`~protocol.errors.ProtocolError` naming the offending field.  Nothing a
-peer sends makes them raise.
+frozen message or a :class:`~cospace.protocol.errors.ProtocolError` naming the offending field.
+Nothing a peer sends makes them raise.
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ from typing import Any, TypeVar
 
 from pydantic import TypeAdapter, ValidationError
 
-from protocol.codes import ReturnId
-from protocol.errors import LineTooLong, LocalProtocolError, ProtocolError
-from protocol.limits import (
+from cospace.protocol.codes import ReturnId
+from cospace.protocol.errors import LineTooLong, LocalProtocolError, ProtocolError
+from cospace.protocol.limits import (
     MAX_DEPTH,
     MAX_ID,
     MAX_ITEMS,
@@ -38,7 +38,7 @@ from protocol.limits import (
     MAX_SAFE_INT,
     SUPPORTED_VERSIONS,
 )
-from protocol.messages import (
+from cospace.protocol.messages import (
     EVENT_TYPES,
     REPORT_TYPES,
     REQUEST_TYPES,

@@ -1,7 +1,7 @@
 """Named limits of the wire protocol, each with where its number comes from.
 
-A peer that exceeds one gets a typed error reply (see :mod:`protocol.framing`); these are not
-tuning knobs but the contract, so both sides may rely on them.
+A peer that exceeds one gets a typed error reply (see :mod:`cospace.protocol.framing`); these are
+not tuning knobs but the contract, so both sides may rely on them.
 """
 
 from __future__ import annotations

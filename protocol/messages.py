@@ -31,8 +31,8 @@ from pydantic import (
     model_validator,
 )
 
-from protocol.codes import ReturnId, code_name
-from protocol.limits import (
+from cospace.protocol.codes import ReturnId, code_name
+from cospace.protocol.limits import (
     MAX_DWELL_S,
     MAX_ID,
     MAX_ITEMS,
@@ -139,7 +139,8 @@ class Message(WireModel):
     model_config = ConfigDict(json_schema_extra=_require_v)
 
     v: Literal[1] = PROTOCOL_VERSION
-    """Protocol version (required on the wire; see :data:`protocol.limits.PROTOCOL_VERSION`)."""
+    """Protocol version (required on the wire; see
+    :data:`cospace.protocol.limits.PROTOCOL_VERSION`)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -261,7 +262,7 @@ class PlannerStatus(WireModel):
     arms: Annotated[tuple[ArmStatus, ...], Field(max_length=MAX_ITEMS)]
     recovered: Annotated[tuple[RecoveredCommand, ...], Field(max_length=MAX_ITEMS)] = ()
     """Commands of earlier runs reported (or still to be reported) as ``daemon_restarted``
-    (the first :data:`~protocol.limits.MAX_ITEMS`; ``reason`` says if there are more)."""
+    (the first :data:`~cospace.protocol.limits.MAX_ITEMS`; ``reason`` says if there are more)."""
 
 
 class ErrorInfo(WireModel):
@@ -819,7 +820,7 @@ class Reply(Message):
     pos: JointPos | CarPosWithElbow | None = None
     """``getFeedbackPosJoint`` (rad) or ``getFeedbackPosCartesian`` (pose in W, m)."""
     state: ULong | None = None
-    """``getState`` bit flags (see :mod:`protocol.codes`)."""
+    """``getState`` bit flags (see :mod:`cospace.protocol.codes`)."""
     manipInfo: ManipInfo | None = None
     alarms: Annotated[tuple[Alarm, ...], Field(max_length=MAX_ITEMS)] | None = None
     softLimit: Annotated[tuple[LimitValue, ...], Field(max_length=MAX_JOINTS)] | None = None

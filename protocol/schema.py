@@ -9,8 +9,8 @@ from typing import Any
 
 from pydantic import TypeAdapter
 
-from protocol.limits import MAX_LINE, PROTOCOL_VERSION
-from protocol.messages import Event, Reply, Report, Request
+from cospace.protocol.limits import MAX_LINE, PROTOCOL_VERSION
+from cospace.protocol.messages import Event, Reply, Report, Request
 
 SCHEMA_KEYS = ("requests", "replies", "events", "controller_messages")
 """Top-level keys of :func:`message_schemas` (besides ``version`` and ``maxLine``)."""

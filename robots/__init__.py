@@ -10,7 +10,7 @@ it in the workspace frame W with ``X_WB``.  The tool frame is the frame named ``
 is the approach direction.  Units: metres and radians.
 """
 
-from robots.description import (
+from cospace.robots.description import (
     Capsule,
     LinkSphereModel,
     RobotDescription,

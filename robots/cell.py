@@ -20,8 +20,9 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from robots.description import known_models, load_robot
-from robots.frames import DEG, MM, pose_from_xyzrpy
+from cospace.deploy import UnknownShippedFile, cell_file
+from cospace.robots.description import known_models, load_robot
+from cospace.robots.frames import DEG, MM, pose_from_xyzrpy
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -225,8 +226,11 @@ def parse_cell(data: dict[str, Any], source: str = "<cell>") -> CellConfig:
 
 
 def load_cell(path: str | Path) -> CellConfig:
-    """Read and validate a TOML cell file."""
-    p = Path(path)
+    """Read and validate a TOML cell file: a path, or a shipped cell's name (``paper``)."""
+    try:
+        p = cell_file(path)
+    except UnknownShippedFile as err:
+        raise CellFileError(str(err)) from None
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:

@@ -2,6 +2,10 @@
 
 All lengths in metres, angles in radians.  Local coordinates are expressed in the frame of the
 body (Pinocchio frame of the same name) that carries the geometry.
+
+Importing this module loads neither Pinocchio nor MuJoCo: each is imported inside the functions
+that build its models, so the protocol and client layers can use :mod:`cospace.robots` without
+them, and the planner (which reads the capsules through Pinocchio) never loads MuJoCo.
 """
 
 from __future__ import annotations
@@ -11,11 +15,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING
+from xml.etree import ElementTree
 
-import mujoco
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
+
+if TYPE_CHECKING:
+    import mujoco
+    import pinocchio as pin
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -109,7 +117,10 @@ class RobotDescription:
 
 
 def capsules_from_mj_model(model: mujoco.MjModel) -> tuple[Capsule, ...]:
-    """Every capsule geom of ``model`` as a :class:`Capsule` in its body's frame."""
+    """Every capsule geom of ``model`` as a :class:`Capsule` in its body's frame (MuJoCo's
+    reading of the geometry: the simulator's; tests compare it with :func:`capsules_from_mjcf`)."""
+    import mujoco
+
     out: list[Capsule] = []
     for g in range(model.ngeom):
         if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_CAPSULE:
@@ -119,42 +130,73 @@ def capsules_from_mj_model(model: mujoco.MjModel) -> tuple[Capsule, ...]:
         mujoco.mju_quat2Mat(rot, model.geom_quat[g])
         axis = rot.reshape(3, 3)[:, 2] * float(model.geom_size[g][1])
         pos = np.asarray(model.geom_pos[g], dtype=np.float64)
-        p0 = pos - axis
-        p1 = pos + axis
-        out.append(
-            Capsule(
-                frame=str(body),
-                p0=(float(p0[0]), float(p0[1]), float(p0[2])),
-                p1=(float(p1[0]), float(p1[1]), float(p1[2])),
-                radius=float(model.geom_size[g][0]),
-            )
-        )
+        out.append(_capsule(str(body), pos - axis, pos + axis, float(model.geom_size[g][0])))
     return tuple(out)
+
+
+def _capsule(frame: str, p0: FloatArray, p1: FloatArray, radius: float) -> Capsule:
+    return Capsule(
+        frame=frame,
+        p0=(float(p0[0]), float(p0[1]), float(p0[2])),
+        p1=(float(p1[0]), float(p1[1]), float(p1[2])),
+        radius=radius,
+    )
+
+
+def capsules_from_mjcf(path: Path, model: pin.Model | None = None) -> tuple[Capsule, ...]:
+    """Every capsule of the MJCF file at ``path``, read by Pinocchio's MJCF parser (the same
+    parser that builds the planner's kinematic model, ``model``), in its body's frame.
+
+    Each capsule's ends are given in the order MuJoCo's reading gives them (the ``to`` end of a
+    ``fromto`` first), so both readings yield the same link spheres in the same order.
+    """
+    import pinocchio as pin
+
+    if model is None:
+        model = pin.buildModelFromMJCF(str(path))
+    geoms = pin.buildGeomFromMJCF(model, str(path), pin.GeometryType.COLLISION)
+    out: list[Capsule] = []
+    for geom in geoms.geometryObjects:
+        shape = geom.geometry
+        if type(shape).__name__ != "Capsule":
+            continue
+        frame = model.frames[geom.parentFrame]
+        # GeometryObject.placement is relative to the parent joint; express it in the body frame.
+        X_FG = frame.placement.inverse() * geom.placement
+        axis = X_FG.rotation[:, 2] * float(shape.halfLength)
+        centre = np.asarray(X_FG.translation, dtype=np.float64)
+        out.append(_capsule(str(frame.name), centre + axis, centre - axis, float(shape.radius)))
+    return tuple(out)
+
+
+def _mjcf_numeric(path: Path, name: str) -> tuple[float, ...] | None:
+    """The ``<custom><numeric name=...>`` data of an MJCF file, if it has one."""
+    for numeric in ElementTree.parse(path).getroot().iter("numeric"):
+        if numeric.get("name") == name:
+            return tuple(float(v) for v in (numeric.get("data") or "").split())
+    return None
 
 
 def _mjcf_description(name: str) -> RobotDescription:
     path = MJCF_DIR / f"{name}.xml"
 
     def build_pin() -> pin.Model:
+        import pinocchio as pin
+
         return pin.buildModelFromMJCF(str(path))
 
     def build_spec() -> mujoco.MjSpec:
+        import mujoco
+
         return mujoco.MjSpec.from_file(str(path))
 
-    mj_model = mujoco.MjModel.from_xml_path(str(path))
-    speed: tuple[float, ...] | None = None
-    nid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_joint_speed")
-    if nid >= 0:
-        adr = int(mj_model.numeric_adr[nid])
-        size = int(mj_model.numeric_size[nid])
-        speed = tuple(float(v) for v in mj_model.numeric_data[adr : adr + size])
     return RobotDescription(
         name=name,
         source=str(path),
         build_pin_model=build_pin,
         build_mj_spec=build_spec,
-        capsules=capsules_from_mj_model(mj_model),
-        max_joint_speed=speed,
+        capsules=capsules_from_mjcf(path, build_pin()),
+        max_joint_speed=_mjcf_numeric(path, "max_joint_speed"),
     )
 
 
@@ -173,7 +215,7 @@ def load_robot(name: str) -> RobotDescription:
     if name in _MJCF_MODELS:
         return _mjcf_description(name)
     if name in _URDF_MODELS:
-        from robots.urdf_arms import ur_description
+        from cospace.robots.urdf_arms import ur_description
 
         return ur_description(name)
     raise UnknownRobotModel(f"unknown robot model {name!r}; known: {', '.join(known_models())}")

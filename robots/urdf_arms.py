@@ -45,14 +45,17 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import mujoco
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 
-from robots.description import TOOL_FRAME, Capsule, RobotDescription, UnknownRobotModel
-from robots.frames import rpy_to_matrix
+from cospace.robots.description import TOOL_FRAME, Capsule, RobotDescription, UnknownRobotModel
+from cospace.robots.frames import rpy_to_matrix
+
+if TYPE_CHECKING:
+    import mujoco
+    import pinocchio as pin
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -370,6 +373,8 @@ def fit_capsule(frame: str, vertices: FloatArray) -> Capsule:
 
 # --------------------------------------------------------------------------- builders
 def _mat_to_quat(R: FloatArray) -> list[float]:
+    import mujoco
+
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
     return [float(x) for x in q]
@@ -391,6 +396,8 @@ def _gripper_segment(chain: _Chain) -> tuple[str, FloatArray, FloatArray]:
 
 
 def _build_pin(urdf_path: Path) -> pin.Model:
+    import pinocchio as pin
+
     model = pin.buildModelFromUrdf(str(urdf_path))
     if not model.existFrame(FLANGE_FRAME):
         raise RobotDataError(f"{urdf_path}: no frame {FLANGE_FRAME!r}")
@@ -404,6 +411,8 @@ def _build_pin(urdf_path: Path) -> pin.Model:
 
 
 def _build_spec(name: str, urdf: _Urdf, chain: _Chain) -> mujoco.MjSpec:
+    import mujoco
+
     spec = mujoco.MjSpec()
     spec.modelname = name
     spec.compiler.autolimits = True

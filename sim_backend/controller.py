@@ -5,19 +5,19 @@ It stands in for a closed industrial controller and knows nothing of the planner
 discrete: the controller runs at sampling instants ``t_k = k * dt`` (``dt`` =
 ``timing.sampling_period_s``) and :meth:`EmulatedController.step` is called with ``k``.
 
-Execution of one command (see :mod:`sim_backend.trajectory`):
+Execution of one command (see :mod:`cospace.sim_backend.trajectory`):
 
 - it starts when it has arrived and the previous command has ended (``t_start = max(arrival,
   previous end)``, exact, not rounded to a sampling instant, so back-to-back commands do not
   accumulate rounding), stands still for ``timing.command_overhead_s`` and then moves;
-- :class:`~protocol.commands.PtpMove` to a tool pose ``X_WT``: along the arm's path model, a
+- :class:`~cospace.protocol.commands.PtpMove` to a tool pose ``X_WT``: along the arm's path model, a
   straight tool line (``path_model = "linear"``) tracked by IK at every sampling instant,
   or a straight line in joint space (``"joint"``) to the IK solution of the target;
 - ``PtpMove`` to a joint target ``q``: always a straight line in joint space (as
   ``movePTPJointAbs`` does on industrial controllers), timed by the tool chord and the
   joint speed limits;
-- :class:`~protocol.commands.Gripper` and :class:`~protocol.commands.Dwell`: stand still
-  for the overhead plus ``duration``.
+- :class:`~cospace.protocol.commands.Gripper` and :class:`~cospace.protocol.commands.Dwell`: stand
+  still for the overhead plus ``duration``.
 
 A *faulty* controller that does not follow the path the planner models can be emulated with a
 :class:`PathDeviation`: Cartesian targets moved by joint interpolation although the arm's path
@@ -27,8 +27,8 @@ error, for commands that start from a given time on (fault injection for verific
 The whole path of a move is computed when the move starts, so a move the controller cannot
 execute (target out of reach or outside the joint limits, a straight line leaving the
 workspace or crossing a singularity or a joint limit) is refused with a
-:class:`~sim_backend.events.Failed` before the arm moves, and the controller goes on with its
-next queued command.  Nothing is raised mid-cycle.
+:class:`~cospace.sim_backend.events.Failed` before the arm moves, and the controller goes on with
+its next queued command.  Nothing is raised mid-cycle.
 
 Units: m, rad, s.  Frames: W (workspace), B (this arm's base, ``X_WB`` from the cell file).
 """
@@ -42,10 +42,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import ControllerCommand, Dwell, Gripper
-from robots.cell import ArmConfig, TimingConfig
-from robots.description import load_robot
-from sim_backend.batch_ik import (
+from cospace.protocol.commands import ControllerCommand, Dwell, Gripper
+from cospace.robots.cell import ArmConfig, TimingConfig
+from cospace.robots.description import load_robot
+from cospace.sim_backend.batch_ik import (
     COARSE_STRIDE,
     MAX_BATCH_BEND,
     MAX_BATCH_JUMP,
@@ -54,15 +54,15 @@ from sim_backend.batch_ik import (
     interpolate_between,
     newton_batch,
 )
-from sim_backend.events import ControllerEvent, Done, Failed, Started
-from sim_backend.ik import (
+from cospace.sim_backend.events import ControllerEvent, Done, Failed, Started
+from cospace.sim_backend.ik import (
     DAMPING,
     MAX_STEP,
     REFINE_ORIENTATION_TOLERANCE,
     REFINE_POSITION_TOLERANCE,
     ArmKinematics,
 )
-from sim_backend.trajectory import (
+from cospace.sim_backend.trajectory import (
     JointLine,
     ToolLine,
     TrapezoidProfile,
@@ -399,7 +399,7 @@ class EmulatedController:
         """IK of a whole sampled line (positions ``P`` (n, 3), rotations ``R`` (n, 3, 3), in B)
         from ``q0``: every COARSE_STRIDE-th sample one after the other (as :meth:`_plan_line`
         does every sample), the others by batched Newton steps from the interpolation of their
-        solved neighbours (:mod:`sim_backend.batch_ik`).  None, leaving the line to the
+        solved neighbours (:mod:`cospace.sim_backend.batch_ik`).  None, leaving the line to the
         sample-by-sample solve, when the line is short or any step does not converge or jumps.
         """
         n = len(P)

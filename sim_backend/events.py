@@ -98,7 +98,7 @@ class CollisionEvent:
 ControllerEvent = Started | Done | Failed
 """What one emulated controller reports."""
 SimEvent = Feedback | Started | Done | Failed | CollisionEvent
-"""What :class:`sim_backend.lockstep.LockstepSim` reports."""
+"""What :class:`cospace.sim_backend.lockstep.LockstepSim` reports."""
 
 
 def event_key(event: SimEvent) -> tuple[object, ...]:

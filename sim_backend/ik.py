@@ -21,9 +21,9 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from robots.description import TOOL_FRAME, RobotDescription
-from robots.linalg import raw_solve
-from sim_backend.trajectory import rotation_log
+from cospace.robots.description import TOOL_FRAME, RobotDescription
+from cospace.robots.linalg import raw_solve
+from cospace.sim_backend.trajectory import rotation_log
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -8,7 +8,7 @@ paper's cell), starting with ``k = 0`` at ``t = 0``.  At each instant, in this o
 1. every controller (in cell order) takes in the commands that have arrived and sets its q;
 2. the scene takes every arm's q; the ground truth records collisions (an *episode* starts when
    a pair of arms that was not touching at the previous instant touches; a
-   :class:`~sim_backend.events.CollisionEvent` is emitted then) and the minimum clearance;
+   :class:`~cospace.sim_backend.events.CollisionEvent` is emitted then) and the minimum clearance;
 3. every ``timing.feedback_period_s`` (an integer number of sampling periods), each arm's q is
    measured and put on the feedback link, which delivers it ``feedback_delay_s`` later (plus
    the faults of :class:`FeedbackFaults`).
@@ -30,11 +30,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import ControllerCommand
-from robots.cell import CellConfig
-from sim_backend.controller import MOTION_QUEUE_LIMIT, EmulatedController, PathDeviation
-from sim_backend.events import CollisionEvent, Feedback, SimEvent
-from sim_backend.scene import DEFAULT_DISTMAX, CellScene
+from cospace.protocol.commands import ControllerCommand
+from cospace.robots.cell import CellConfig
+from cospace.sim_backend.controller import MOTION_QUEUE_LIMIT, EmulatedController, PathDeviation
+from cospace.sim_backend.events import CollisionEvent, Feedback, SimEvent
+from cospace.sim_backend.scene import DEFAULT_DISTMAX, CellScene
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -105,8 +105,9 @@ class LockstepSim:
     ``q_start`` maps arm names to their initial configurations (rad); an arm left out starts
     at its cell ``home_q`` (all zero if none).  ``feedback_delay_s`` overrides
     ``timing.feedback_delay_s``; ``faults`` adds link faults; ``deviations`` makes arms'
-    controllers depart from the modelled path (:class:`~sim_backend.controller.PathDeviation`);
-    ``distmax`` (m) is how far clearance is measured exactly.
+    controllers depart from the modelled path
+    (:class:`~cospace.sim_backend.controller.PathDeviation`); ``distmax`` (m) is how far clearance
+    is measured exactly.
     """
 
     def __init__(

@@ -1,9 +1,9 @@
 """The emulated middle + low level as MLI controller endpoints over TCP, one per arm, in
 (scaled) real time.
 
-:class:`SimServer` wraps a :class:`~sim_backend.realtime.RealtimeSim` (the lockstep simulator
-with pause / resume / stop) and drives it from the event loop's monotonic clock: sim time is
-``speed * (loop.time() - t0)``.  Every few ms of wall time (:data:`LOOP_PERIOD_S`) the loop
+:class:`SimServer` wraps a :class:`~cospace.sim_backend.realtime.RealtimeSim` (the lockstep
+simulator with pause / resume / stop) and drives it from the event loop's monotonic clock: sim time
+is ``speed * (loop.time() - t0)``.  Every few ms of wall time (:data:`LOOP_PERIOD_S`) the loop
 advances the simulator to that time in chunks of at most :data:`CHUNK_STEPS` sampling periods,
 yielding to the event loop between chunks, so MuJoCo work does not starve the sockets; a late
 loop catches up in whole sampling periods (no ground-truth check is ever skipped).
@@ -48,9 +48,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from protocol import commands as cmds
-from protocol import messages as m
-from protocol.codes import (
+from cospace.protocol import commands as cmds
+from cospace.protocol import messages as m
+from cospace.protocol.codes import (
     STATE_ALARMED,
     STATE_BUFFER_FULL,
     STATE_MOVING,
@@ -58,16 +58,16 @@ from protocol.codes import (
     ReturnId,
     code_name,
 )
-from protocol.convert import X_to_carpos, X_to_hgmatrix, q_to_jointpos, to_command
-from protocol.errors import LocalProtocolError, ProtocolError
-from protocol.framing import LineDecoder, decode_request, encode
-from protocol.limits import MAX_ITEMS, MAX_LINE, MAX_TEXT
-from robots.cell import CellConfig
-from robots.description import load_robot
-from sim_backend.controller import MOTION_QUEUE_LIMIT, PathDeviation
-from sim_backend.events import CollisionEvent, Done, Failed, Feedback, SimEvent, Started
-from sim_backend.ik import ArmKinematics
-from sim_backend.realtime import STOPPED_REASON, InterruptibleController, RealtimeSim
+from cospace.protocol.convert import X_to_carpos, X_to_hgmatrix, q_to_jointpos, to_command
+from cospace.protocol.errors import LocalProtocolError, ProtocolError
+from cospace.protocol.framing import LineDecoder, decode_request, encode
+from cospace.protocol.limits import MAX_ITEMS, MAX_LINE, MAX_TEXT
+from cospace.robots.cell import CellConfig
+from cospace.robots.description import load_robot
+from cospace.sim_backend.controller import MOTION_QUEUE_LIMIT, PathDeviation
+from cospace.sim_backend.events import CollisionEvent, Done, Failed, Feedback, SimEvent, Started
+from cospace.sim_backend.ik import ArmKinematics
+from cospace.sim_backend.realtime import STOPPED_REASON, InterruptibleController, RealtimeSim
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -207,7 +207,7 @@ class SimServer:
       ``FULL_MOTION_QUEUE_ERR``.
     - ``feedback_delay_s``: overrides ``timing.feedback_delay_s`` (sim s).
     - ``deviations``: per-arm controller faults that leave the modelled path
-      (:class:`~sim_backend.controller.PathDeviation`).
+      (:class:`~cospace.sim_backend.controller.PathDeviation`).
 
     ``await start()`` binds and starts the clock; ``await stop()`` closes everything and
     returns :meth:`summary`.  ``done`` is set when the server has stopped (or its simulation

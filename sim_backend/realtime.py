@@ -1,8 +1,8 @@
 """Controllers that can be paused, resumed and stopped, and the lockstep simulator built on them,
-for the wall-clock MLI server (:mod:`sim_backend.mli_server`).
+for the wall-clock MLI server (:mod:`cospace.sim_backend.mli_server`).
 
-:class:`~sim_backend.controller.EmulatedController` executes its FIFO queue to the end; a real
-controller also obeys MCI's ``pause()``, ``resume()`` and ``stop()``.  Here:
+:class:`~cospace.sim_backend.controller.EmulatedController` executes its FIFO queue to the end; a
+real controller also obeys MCI's ``pause()``, ``resume()`` and ``stop()``.  Here:
 
 - **pause**: the arm holds where it is at the last sampling instant (no deceleration ramp: an
   emulation), the executing command and the queue wait; commands keep arriving.
@@ -11,7 +11,7 @@ controller also obeys MCI's ``pause()``, ``resume()`` and ``stop()``.  Here:
 - **stop**: every queued (and arriving) command is discarded; a moving arm decelerates along its
   path to rest within at most ``timing.accel_time_s`` (the controller's rated deceleration at
   full speed); a gripper action or a dwell ends at once.  The executing command and every
-  discarded one are reported as :class:`~sim_backend.events.Failed` (reason ``stopped``).
+  discarded one are reported as :class:`~cospace.sim_backend.events.Failed` (reason ``stopped``).
 
 Time is discrete as in the base class: requests act at the last simulated sampling instant
 ``k * dt`` and take effect from the next one.  Units: m, rad, s.
@@ -24,18 +24,18 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import Gripper
-from robots.cell import ArmConfig, CellConfig, TimingConfig
-from sim_backend.controller import (
+from cospace.protocol.commands import Gripper
+from cospace.robots.cell import ArmConfig, CellConfig, TimingConfig
+from cospace.sim_backend.controller import (
     MOTION_QUEUE_LIMIT,
     EmulatedController,
     PathDeviation,
     _Execution,
 )
-from sim_backend.events import ControllerEvent, Done, Failed
-from sim_backend.ik import ArmKinematics
-from sim_backend.lockstep import FeedbackFaults, LockstepSim
-from sim_backend.scene import DEFAULT_DISTMAX
+from cospace.sim_backend.events import ControllerEvent, Done, Failed
+from cospace.sim_backend.ik import ArmKinematics
+from cospace.sim_backend.lockstep import FeedbackFaults, LockstepSim
+from cospace.sim_backend.scene import DEFAULT_DISTMAX
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -1,7 +1,7 @@
 """The MuJoCo scene of a whole cell: the ground truth for collisions and clearance between arms.
 
-Every arm's MJCF (``robots.load_robot(model).build_mj_spec()``) is attached to one world spec
-at its base pose ``X_WB`` (cell file), its names prefixed ``"<arm>/"`` (``"arm1/l_col"``).
+Every arm's MJCF (``cospace.robots.load_robot(model).build_mj_spec()``) is attached to one world
+spec at its base pose ``X_WB`` (cell file), its names prefixed ``"<arm>/"`` (``"arm1/l_col"``).
 The world frame of the scene is the workspace frame W.
 
 Collision filtering: arm ``i``'s geoms get ``contype = 1 << i`` and ``conaffinity`` = every
@@ -33,8 +33,8 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from robots.cell import CellConfig
-from robots.description import load_robot
+from cospace.robots.cell import CellConfig
+from cospace.robots.description import load_robot
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

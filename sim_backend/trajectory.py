@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from robots.cell import TimingConfig
-from robots.frames import MM
+from cospace.robots.cell import TimingConfig
+from cospace.robots.frames import MM
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -1,8 +1,8 @@
 """Example applications from the paper, on the cospace client library.
 
-- :mod:`clients.apps.candy`: candy serving (Fig. 1), random users' orders into a shared box;
-- :mod:`clients.apps.bin_picking`: bin picking from a shared bin, random "vision" poses;
-- :mod:`clients.apps.assembly`: ordered tasks, part B after arm1's task-finished flag for A
+- :mod:`cospace.clients.apps.candy`: candy serving (Fig. 1), random users' orders into a shared box;
+- :mod:`cospace.clients.apps.bin_picking`: bin picking from a shared bin, random "vision" poses;
+- :mod:`cospace.clients.apps.assembly`: ordered tasks, part B after arm1's task-finished flag for A
   (§3.4), learnt through an observer session.
 
 Each module has ``plan(arm, *, seed, ...)`` (the tasks, as data, mm and degrees),
@@ -15,8 +15,8 @@ from __future__ import annotations
 from collections.abc import Awaitable, Callable
 from typing import Protocol
 
-from clients.apps import assembly, bin_picking, candy
-from clients.apps.common import AppReport, Endpoint
+from cospace.clients.apps import assembly, bin_picking, candy
+from cospace.clients.apps.common import AppReport, Endpoint
 
 
 class AppMain(Protocol):

@@ -24,7 +24,7 @@ import contextlib
 import random
 from collections.abc import Callable
 
-from clients.apps.common import (
+from cospace.clients.apps.common import (
     OPEN,
     AppReport,
     Endpoint,
@@ -36,7 +36,7 @@ from clients.apps.common import (
     rest_pose,
     run_plan,
 )
-from clients.client import Client
+from cospace.clients.client import Client
 
 APP = "assembly"
 FIRST_ARM = "arm1"

@@ -14,7 +14,7 @@ import random
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from clients.apps.common import (
+from cospace.clients.apps.common import (
     OPEN,
     AppReport,
     Endpoint,
@@ -28,7 +28,7 @@ from clients.apps.common import (
     run_single_session,
     side_of,
 )
-from clients.client import Client
+from cospace.clients.client import Client
 
 APP = "bin"
 BIN_X_MM = (265.0, 345.0)

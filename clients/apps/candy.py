@@ -15,7 +15,7 @@ import random
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from clients.apps.common import (
+from cospace.clients.apps.common import (
     OPEN,
     AppReport,
     Endpoint,
@@ -30,7 +30,7 @@ from clients.apps.common import (
     run_single_session,
     side_of,
 )
-from clients.client import Client
+from cospace.clients.client import Client
 
 APP = "candy"
 KINDS = {"arm1": ("cola", "lemon", "mint"), "arm2": ("choco", "toffee", "berry")}

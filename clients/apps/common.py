@@ -3,10 +3,10 @@
 An application is planned as a list of :class:`TaskPlan` (paper §3: an *operation* is a series
 of *tasks*, a task a series of *motions*).  Each task has a name, its steps (PTP moves in the
 paper's notation, gripper, dwell) and the tasks of other arms it must wait for (paper §3.4,
-task-finished flags).  :func:`run_plan` executes a plan on a :class:`~clients.client.Client`:
-per task, wait for the prerequisite ``taskDone`` flags on an observer session, then
-``taskBegin``, the steps (sent back to back, the planner queues them), ``taskEnd``, and wait
-for this task's ``taskDone``.
+task-finished flags).  :func:`run_plan` executes a plan on a
+:class:`~cospace.clients.client.Client`: per task, wait for the prerequisite ``taskDone`` flags on
+an observer session, then ``taskBegin``, the steps (sent back to back, the planner queues them),
+``taskEnd``, and wait for this task's ``taskDone``.
 
 Layout of the paper's cell (``deploy/cells/paper.toml``, mm in the workspace frame W): arm1's
 base at y = -250, arm2's at y = +250, both facing +x; the common workspace is |y| <= 150.
@@ -22,7 +22,7 @@ from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
-from clients.client import Client, Connecting, connect
+from cospace.clients.client import Client, Connecting, connect
 
 PoseMmDeg = tuple[float, float, float, float, float, float]
 """(x, y, z) in mm and (roll, pitch, yaw) in degrees, in W, tool-down convention."""
@@ -148,8 +148,9 @@ async def run_plan(
 
     ``observer`` (an observer session) is needed when a task waits for another arm's flags;
     ``task_timeout`` (s) bounds each task's wait; ``say`` receives progress lines for people.
-    Raises :class:`~clients.client.CommandRefused` / :class:`~clients.client.CommandFailed`
-    when a command does not succeed (the task's ``taskEnd`` is then not sent).
+    Raises :class:`~cospace.clients.client.CommandRefused` /
+    :class:`~cospace.clients.client.CommandFailed` when a command does not succeed (the task's
+    ``taskEnd`` is then not sent).
     """
     report = AppReport(app=app, arm=client.arm or "?")
     started = time.monotonic()

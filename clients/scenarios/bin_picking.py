@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import random
 
-from clients.scenarios.builder import ProgramBuilder, above, pose
-from clients.scenarios.format import Scenario
-from clients.scenarios.layout import ARMS, home, own
+from cospace.clients.scenarios.builder import ProgramBuilder, above, pose
+from cospace.clients.scenarios.format import Scenario
+from cospace.clients.scenarios.layout import ARMS, home, own
 
 NAME = "bin_picking"
 DEFAULT_SEED = 2

@@ -1,15 +1,16 @@
 """A small builder the scenario generators use to write arm programs in the scenario format.
 
-Poses are (x, y, z) mm and (roll, pitch, yaw) deg in W, tool down (see :mod:`robots.frames`).
-A pick or place is the usual four PTP steps: above the spot (``approach_mm`` higher), down,
-gripper, up.  Every generator builds its commands with this, so all scenarios read alike.
+Poses are (x, y, z) mm and (roll, pitch, yaw) deg in W, tool down (see
+:mod:`cospace.robots.frames`). A pick or place is the usual four PTP steps: above the spot
+(``approach_mm`` higher), down, gripper, up.  Every generator builds its commands with this, so all
+scenarios read alike.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-from clients.scenarios.format import ArmProgram, CommandSpec, PoseMmDeg
+from cospace.clients.scenarios.format import ArmProgram, CommandSpec, PoseMmDeg
 
 APPROACH_MM = 80.0
 """Height (mm) above a pick or place spot from which the tool goes straight down."""

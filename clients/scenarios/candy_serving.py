@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import random
 
-from clients.scenarios.builder import ProgramBuilder, pose
-from clients.scenarios.format import Scenario
-from clients.scenarios.layout import ARMS, SIDE, home, own
+from cospace.clients.scenarios.builder import ProgramBuilder, pose
+from cospace.clients.scenarios.format import Scenario
+from cospace.clients.scenarios.layout import ARMS, SIDE, home, own
 
 NAME = "candy_serving"
 DEFAULT_SEED = 1

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import random
 
-from clients.scenarios.builder import ProgramBuilder
-from clients.scenarios.format import Scenario
-from clients.scenarios.layout import ARMS, home, other, own
+from cospace.clients.scenarios.builder import ProgramBuilder
+from cospace.clients.scenarios.format import Scenario
+from cospace.clients.scenarios.layout import ARMS, home, other, own
 
 NAME = "crossing"
 DEFAULT_SEED = 3

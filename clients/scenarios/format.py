@@ -2,7 +2,7 @@
 
 A scenario names a cell file and lists, per arm, the commands its application sends, in order.
 ``cospace bench run FILE`` runs it with every method and the offline optimum; the eight
-application scenarios of :mod:`clients.scenarios.catalogue` are written in this format
+application scenarios of :mod:`cospace.clients.scenarios.catalogue` are written in this format
 (``deploy/scenarios/*.toml``).  The format is documented with an example in
 ``docs/scenarios.md``.  Example::
 
@@ -24,7 +24,7 @@ application scenarios of :mod:`clients.scenarios.catalogue` are written in this 
     ]
 
 Command kinds (exactly one per entry): ``move`` (a PTP motion to a tool pose in W, tool-down
-convention of :mod:`robots.frames`), ``gripper`` (``"open"`` / ``"close"``, ``duration_s``,
+convention of :mod:`cospace.robots.frames`), ``gripper`` (``"open"`` / ``"close"``, ``duration_s``,
 default 0.5 s), ``dwell_s`` (stand still that long), ``task_end`` (a task-finished marker, paper
 §3.4).  Any command may carry ``label`` and ``after``: a list of ``"arm:task"`` flags the
 application waits for before sending that command (and, keeping order, every later one).
@@ -45,6 +45,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from cospace.deploy import cells_dir
+
 PoseMmDeg = tuple[float, float, float, float, float, float]
 """(x, y, z) in mm and (roll, pitch, yaw) in degrees, in the workspace frame W."""
 
@@ -52,10 +54,6 @@ NAME_PATTERN = r"^[A-Za-z][A-Za-z0-9_.-]{0,63}$"
 FLAG_PATTERN = r"^[A-Za-z][A-Za-z0-9_-]{0,31}:[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 DEFAULT_GRIPPER_S = 0.5
 """Gripper duration (s) when a file gives none (the planner's :class:`Gripper` default)."""
-CELLS_DIR = Path(__file__).resolve().parents[2] / "deploy" / "cells"
-"""Where a bare cell name (``cell = "paper"``) is looked up: this checkout's ``deploy/cells``."""
-SCENARIOS_DIR = Path(__file__).resolve().parents[2] / "deploy" / "scenarios"
-"""Where the shipped scenario files live."""
 
 
 class ScenarioFileError(ValueError):
@@ -283,10 +281,11 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def resolve_cell(sc: Scenario, scenario_path: str | Path | None = None) -> Path:
-    """The cell file a scenario names: a bare name in :data:`CELLS_DIR`, else a relative path."""
+    """The cell file a scenario names: a bare name is a shipped cell (:mod:`cospace.deploy`),
+    anything else a path, relative to the scenario file."""
     ref = sc.cell
     if "/" not in ref and "\\" not in ref and not ref.endswith(".toml"):
-        return CELLS_DIR / f"{ref}.toml"
+        return cells_dir() / f"{ref}.toml"
     p = Path(ref)
     if p.is_absolute() or scenario_path is None:
         return p

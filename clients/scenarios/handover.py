@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import random
 
-from clients.scenarios.builder import ProgramBuilder, above, pose
-from clients.scenarios.format import Scenario
-from clients.scenarios.layout import home, own
+from cospace.clients.scenarios.builder import ProgramBuilder, above, pose
+from cospace.clients.scenarios.format import Scenario
+from cospace.clients.scenarios.layout import home, own
 
 NAME = "handover"
 DEFAULT_SEED = 7

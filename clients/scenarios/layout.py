@@ -9,8 +9,8 @@ arm1 with ``side = -1`` and mirrored (y -> -y) for arm2 with ``side = +1``.
 
 from __future__ import annotations
 
-from clients.scenarios.builder import pose
-from clients.scenarios.format import PoseMmDeg
+from cospace.clients.scenarios.builder import pose
+from cospace.clients.scenarios.format import PoseMmDeg
 
 ARMS = ("arm1", "arm2")
 SIDE = {"arm1": -1.0, "arm2": 1.0}

@@ -1,7 +1,7 @@
 """The paper's Table 3: the motion commands sent to arm1 and arm2, run twice (§6).
 
 Poses as the paper writes them: (x, y, z) in mm and (roll, pitch, yaw) in degrees, in the
-workspace frame W midway between the bases (tool-down convention, see ``robots.frames``).
+workspace frame W midway between the bases (tool-down convention, see ``cospace.robots.frames``).
 """
 
 from __future__ import annotations

@@ -13,14 +13,14 @@ import sys
 from collections.abc import Sequence
 
 SUBCOMMAND_MODULES = (
-    "server.cli.cell_cmd",
-    "server.cli.bench_cmd",
-    "server.cli.protocol_cmd",
-    "server.cli.client_cmd",
-    "server.cli.serve_cmd",
-    "server.cli.demo_cmd",
-    "server.cli.verify_cmd",
-    "server.cli.sim_cmd",
+    "cospace.server.cli.cell_cmd",
+    "cospace.server.cli.bench_cmd",
+    "cospace.server.cli.protocol_cmd",
+    "cospace.server.cli.client_cmd",
+    "cospace.server.cli.serve_cmd",
+    "cospace.server.cli.demo_cmd",
+    "cospace.server.cli.verify_cmd",
+    "cospace.server.cli.sim_cmd",
 )
 
 

@@ -1,7 +1,7 @@
-"""``python -m server.cli``."""
+"""``python -m cospace.server.cli``."""
 
 import sys
 
-from server.cli import main
+from cospace.server.cli import main
 
 sys.exit(main())

@@ -5,8 +5,8 @@ case ``table3``), each with method ``none`` (T1), ``interlock`` (method 1, T2), 
 (the paper's method 2, T3), every improved method and the offline optimum (``T_oracle``): per
 method the makespan T (s), Q by the paper's formula (1), ground-truth collisions, minimum
 clearance (mm), waiting-position and step-aside counts, and the mean Q per method over the
-scenarios (:mod:`server.harness.apps`).  ``--charts DIR`` writes one SVG command chart per case
-and method (Fig. 15 style).  ``--json`` prints::
+scenarios (:mod:`cospace.server.harness.apps`).  ``--charts DIR`` writes one SVG command chart per
+case and method (Fig. 15 style).  ``--json`` prints::
 
     {"scenarios": [{"name", "priority", "T1", "T2", "T3", "T_oracle",
                     "methods": {METHOD: {"T", "Q", "collisions", ...}}}],
@@ -23,10 +23,10 @@ import math
 import sys
 from pathlib import Path
 
-from server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
-from server.harness.apps import CASES, format_report, run_apps
-from server.harness.oracle import DEFAULT_STEP_S
-from server.harness.scenario_run import ScenarioError
+from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
+from cospace.server.harness.apps import CASES, format_report, run_apps
+from cospace.server.harness.oracle import DEFAULT_STEP_S
+from cospace.server.harness.scenario_run import ScenarioError
 
 EXIT_COLLISION = 1
 

@@ -24,22 +24,20 @@ import sys
 import time
 from collections.abc import Callable
 from functools import partial
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from robots.cell import CellFileError
-from robots.frames import MM
-from server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK, build_cell
-from server.core.cell_model import CellModel
-from server.core.paths import PathError
+from cospace.robots.cell import CellFileError
+from cospace.robots.frames import MM
+from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK, build_cell
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.paths import PathError
 
 FloatArray = npt.NDArray[np.float64]
 
-DEFAULT_CELL = Path(__file__).resolve().parents[2] / "deploy" / "cells" / "paper.toml"
-"""The paper's cell of this checkout (found from the package, so any cwd works)."""
 DEFAULT_REPEAT = 1000
 """Timed calls per metric (the sweep metric uses a tenth of it, at least 5): a few seconds."""
 MOVE_LENGTH = 0.300
@@ -199,10 +197,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     kin.add_argument(
         "--cell",
-        type=Path,
-        default=DEFAULT_CELL,
+        type=cell_argument,
+        default=PAPER_CELL,
         metavar="FILE",
-        help=f"cell file (default: {DEFAULT_CELL})",
+        help="cell file or shipped cell name (default: paper)",
     )
     kin.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     kin.add_argument(
@@ -213,12 +211,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help=f"timed calls per metric (default {DEFAULT_REPEAT}; the sweep uses N/10, at least 5)",
     )
     kin.set_defaults(func=run_kinematics)
-    from server.cli import bench_apps, bench_scenarios, bench_table4
+    from cospace.server.cli import bench_apps, bench_scenarios, bench_table4
 
     bench_table4.register_bench(sub)
     bench_scenarios.register_bench(sub)
     bench_apps.register_bench(sub)
-    from server.cli import bench_latency, bench_scale
+    from cospace.server.cli import bench_latency, bench_scale
 
     bench_latency.register_bench(sub)
     bench_scale.register_bench(sub)

@@ -1,6 +1,6 @@
 """``cospace bench latency [--json] [--repeat N] [--moves N]``: planner and relay latencies (µs).
 
-See :mod:`server.harness.latency`.  The JSON object has ``admission_us`` (cold: sweep cache
+See :mod:`cospace.server.harness.latency`.  The JSON object has ``admission_us`` (cold: sweep cache
 emptied before each move), ``admission_repeat_us`` (the same moves again, sweeps cached),
 ``feedback_us`` and ``deadlock_us`` (method 2), ``relay_us`` (8 clients, uvloop) and ``detail``
 with every figure per method, loop and client count.
@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 from typing import Any
 
-from robots.cell import load_cell
-from server.cli.bench_cmd import DEFAULT_CELL
-from server.core.cell_model import CellModel
-from server.harness.latency import planner_latencies, relay_latency, run_relay
+from cospace.robots.cell import load_cell
+from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.core.cell_model import CellModel
+from cospace.server.harness.latency import planner_latencies, relay_latency, run_relay
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
 def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``latency`` to the ``bench`` subcommands."""
     p = sub.add_parser("latency", help="planner admission/feedback/deadlock and relay latency, µs")
-    p.add_argument("--cell", type=Path, default=DEFAULT_CELL, metavar="FILE")
+    p.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
     p.add_argument("--json", action="store_true")
     p.add_argument("--repeat", type=int, default=200, help="planner samples per figure")
     p.add_argument("--moves", type=int, default=200, help="relayed moves per configuration")

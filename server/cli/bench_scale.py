@@ -1,6 +1,7 @@
 """``cospace bench scale [--json] [--repeat N] [--sim-seconds S]``: growth of the planner's
 latencies with arms, voxel size, workspace size and move length, and the lockstep simulator's
-speed (see :mod:`server.harness.scale`).  A benchmark: it measures and prints, asserts nothing.
+speed (see :mod:`cospace.server.harness.scale`).  A benchmark: it measures and prints, asserts
+nothing.
 
 The JSON object has ``baseline``, ``planner`` (per axis a list of cases, each with
 ``admission_us``, ``feedback_us``, ``deadlock_us`` as ``{p50, p99, max}`` and ``ratio`` to the
@@ -14,7 +15,7 @@ import argparse
 import json
 import sys
 
-from server.harness.scale import bench_scale, format_scale
+from cospace.server.harness.scale import bench_scale, format_scale
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,8 +1,8 @@
 """``cospace bench oracle`` and ``cospace bench run FILE``: the offline optimum and user scenarios.
 
 - ``bench oracle [FILE] [--step S] [--json]``: the minimum makespan a timing-only method could
-  reach on fixed paths (:mod:`server.harness.oracle`), with its release schedule, for a scenario
-  file or (without FILE) the paper's Table 3 run twice on the paper cell.
+  reach on fixed paths (:mod:`cospace.server.harness.oracle`), with its release schedule, for a
+  scenario file or (without FILE) the paper's Table 3 run twice on the paper cell.
 - ``bench run FILE [--step S] [--json]``: a scenario file (``docs/scenarios.md``) run in the
   lockstep simulator with every method, plus the oracle; prints one ``bench apps`` entry:
   ``{"name", "priority", "T1", "T2", "T_oracle", "methods": {METHOD: {"T", "Q", "collisions"}}}``.
@@ -20,17 +20,22 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from clients.scenarios.format import ScenarioFileError, load_scenario
-from clients.scenarios.table3 import table3_program
-from robots.cell import CellFileError, load_cell
-from server.cli.bench_cmd import DEFAULT_CELL
-from server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
-from server.core.cell_model import CellModel
-from server.core.paths import PathError
-from server.harness.oracle import DEFAULT_STEP_S, OracleError, OracleResult, oracle_for_programs
-from server.harness.scenario_run import ScenarioError, prepare, run_scenario
-from server.harness.scenario_run import oracle as scenario_oracle
-from server.harness.scenario_setup import moves, start_configuration
+from cospace.clients.scenarios.format import ScenarioFileError, load_scenario
+from cospace.clients.scenarios.table3 import table3_program
+from cospace.robots.cell import CellFileError, load_cell
+from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.paths import PathError
+from cospace.server.harness.oracle import (
+    DEFAULT_STEP_S,
+    OracleError,
+    OracleResult,
+    oracle_for_programs,
+)
+from cospace.server.harness.scenario_run import ScenarioError, prepare, run_scenario
+from cospace.server.harness.scenario_run import oracle as scenario_oracle
+from cospace.server.harness.scenario_setup import moves, start_configuration
 
 EXIT_COLLISION = 1
 
@@ -146,8 +151,8 @@ def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     o.add_argument("file", nargs="?", type=Path, default=None, metavar="FILE")
     o.add_argument(
         "--cell",
-        type=Path,
-        default=DEFAULT_CELL,
+        type=cell_argument,
+        default=PAPER_CELL,
         metavar="FILE",
         help="cell for Table 3 (without FILE)",
     )

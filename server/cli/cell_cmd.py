@@ -7,7 +7,7 @@ whether each of the paper's Table 3 poses is reachable by its arm.  ``--json`` p
 object instead (keys ``cell``, ``arms``, ``grid``, ``common``, ``common_elements``,
 ``table3_reachable``; the last is ``null`` for cells without ``arm1`` / ``arm2``).
 
-A cell file that cannot be used prints its :class:`robots.cell.CellFileError` message (which
+A cell file that cannot be used prints its :class:`cospace.robots.cell.CellFileError` message (which
 names the field) on stderr and exits with status 2.
 """
 
@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from clients.scenarios.table3 import TABLE3
-from robots.cell import CellFileError, load_cell
-from robots.frames import MM, tool_pose_mm_deg
-from server.core.cell_model import CellModel
+from cospace.clients.scenarios.table3 import TABLE3
+from cospace.robots.cell import CellFileError, load_cell
+from cospace.robots.frames import MM, tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -1,6 +1,6 @@
 """``cospace client ...``: talk to the planner daemon from a shell, as an application or observer.
 
-People type mm and degrees; the wire carries m and rad (``clients.client`` converts)::
+People type mm and degrees; the wire carries m and rad (``cospace.clients.client`` converts)::
 
     cospace client --arm arm1 --cell deploy/cells/paper.toml move 300 -250 250 0 0 0
     cospace client --arm arm1 joint 0 17 -17 0 -69 0          # degrees, one per joint
@@ -41,15 +41,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from clients.apps import APPS, COUNT_DEFAULTS, Endpoint
-from clients.client import (
+from cospace.clients.apps import APPS, COUNT_DEFAULTS, Endpoint
+from cospace.clients.client import (
     Client,
     CommandFailed,
     CommandRefused,
     EventStream,
     connect,
 )
-from clients.format import (
+from cospace.clients.format import (
     deg,
     format_event,
     format_matrix_mm,
@@ -57,8 +57,9 @@ from clients.format import (
     pose_mm_deg,
     state_bits,
 )
-from protocol import messages as m
-from robots.cell import CellFileError, load_cell
+from cospace.protocol import messages as m
+from cospace.robots.cell import CellFileError, load_cell
+from cospace.server.cli.args import cell_argument
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 1
@@ -92,7 +93,7 @@ class Settings:
     reply_timeout: float
 
     def endpoint(self) -> Endpoint:
-        """As an app :class:`~clients.apps.common.Endpoint` (needs ``--arm``)."""
+        """As an app :class:`~cospace.clients.apps.common.Endpoint` (needs ``--arm``)."""
         return Endpoint(
             self.host,
             self.port,
@@ -501,7 +502,7 @@ async def run_action(args: argparse.Namespace) -> int:
 
 async def amain(argv: Sequence[str]) -> int:
     """``cospace client ARGV...`` inside a running event loop (for tests and embedding)."""
-    from server.cli import build_parser
+    from cospace.server.cli import build_parser
 
     args = build_parser().parse_args(["client", *argv])
     return await run_action(args)
@@ -532,7 +533,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.add_argument("--credential", default=None, help="the arm's credential (or env)")
     p.add_argument("--observer-credential", default=None, help="observer credential (or env)")
     p.add_argument(
-        "--cell", type=Path, default=None, help="cell file: defaults for address and credentials"
+        "--cell",
+        type=cell_argument,
+        default=None,
+        help="cell file: defaults for address and credentials",
     )
     p.add_argument(
         "--timeout", type=float, default=None, help="seconds to wait for done (default: no limit)"

@@ -22,15 +22,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from clients.client import Client, connect
-from clients.scenarios.table3 import table3_program
-from robots.cell import CellConfig, CellFileError, load_cell
-from server.cli.bench_cmd import DEFAULT_CELL
-from server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
-from server.cli.serve_cmd import run_loop
-from server.core.methods import METHOD_NAMES
-from server.daemon.logs import setup_logging
-from server.daemon.service import PlannerDaemon
+from cospace.clients.client import Client, connect
+from cospace.clients.scenarios.table3 import table3_program
+from cospace.robots.cell import CellConfig, CellFileError, load_cell
+from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
+from cospace.server.cli.serve_cmd import run_loop
+from cospace.server.core.methods import METHOD_NAMES
+from cospace.server.daemon.logs import setup_logging
+from cospace.server.daemon.service import PlannerDaemon
 
 START_TIMEOUT_S = 30.0
 """Wall seconds allowed for the simulator to listen and every arm's position to be known."""
@@ -86,7 +86,7 @@ async def demo(
     cmd = [
         sys.executable,
         "-m",
-        "server.cli",
+        "cospace.server.cli",
         "sim",
         "--cell",
         str(cell_path),
@@ -200,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
 
     run_loop(main())
     if args.lockstep:
-        from server.harness.table4 import run_table4
+        from cospace.server.harness.table4 import run_table4
 
         _report, res = run_table4(config, methods=(args.method,))
         t_lock = res[args.method].makespan
@@ -229,7 +229,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p = subparsers.add_parser(
         "demo", help="simulator + daemon + two clients on loopback, Table 3 x2"
     )
-    p.add_argument("--cell", type=Path, default=DEFAULT_CELL, metavar="FILE")
+    p.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
     p.add_argument("--method", choices=METHOD_NAMES, default="allocation")
     p.add_argument(
         "--speed", type=float, default=5.0, help="simulator speed, x real time (default 5)"

@@ -1,7 +1,8 @@
 """``cospace protocol schema``: the JSON Schema of every wire message, as one JSON document.
 
 Prints ``{"version", "maxLine", "requests", "replies", "events", "controller_messages"}`` (see
-:func:`protocol.schema.message_schemas`) on stdout; ``docs/protocol.md`` describes the messages.
+:func:`cospace.protocol.schema.message_schemas`) on stdout; ``docs/protocol.md`` describes the
+messages.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import argparse
 import json
 import sys
 
-from protocol.schema import message_schemas
+from cospace.protocol.schema import message_schemas
 
 
 def run_schema(args: argparse.Namespace) -> int:

@@ -7,14 +7,14 @@ import asyncio
 import contextlib
 import signal
 import sys
-from pathlib import Path
 
-from robots.cell import CellFileError, load_cell
-from server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
-from server.core.methods import METHOD_NAMES
-from server.daemon.journal import JournalError
-from server.daemon.logs import setup_logging
-from server.daemon.service import ConfigurationError, PlannerDaemon, parse_endpoint
+from cospace.robots.cell import CellFileError, load_cell
+from cospace.server.cli.args import cell_argument
+from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
+from cospace.server.core.methods import METHOD_NAMES
+from cospace.server.daemon.journal import JournalError
+from cospace.server.daemon.logs import setup_logging
+from cospace.server.daemon.service import ConfigurationError, PlannerDaemon, parse_endpoint
 
 
 def run_loop(main: object) -> None:
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``serve``."""
     p = subparsers.add_parser("serve", help="run the planner daemon for a cell")
-    p.add_argument("--cell", type=Path, required=True, metavar="FILE")
+    p.add_argument("--cell", type=cell_argument, required=True, metavar="FILE")
     p.add_argument("--method", choices=METHOD_NAMES, default=None, help="default: the cell's")
     p.add_argument("--host", default=None, help="listen address (default: the cell's, loopback)")
     p.add_argument("--port", type=int, default=None, help="listen port (default: the cell's)")

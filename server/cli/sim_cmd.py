@@ -1,8 +1,8 @@
 """``cospace sim --cell FILE [--speed K]``: the emulated controllers of a cell as MLI endpoints.
 
 One TCP listener per arm at the arm's ``controller`` address (docs/protocol.md §7), served by
-:class:`sim_backend.mli_server.SimServer`; sim time runs ``--speed`` times faster than the wall
-clock (match the planner's ``cospace serve --time-scale``).  Human-readable log lines go to
+:class:`cospace.sim_backend.mli_server.SimServer`; sim time runs ``--speed`` times faster than the
+wall clock (match the planner's ``cospace serve --time-scale``).  Human-readable log lines go to
 stderr.  On SIGINT / SIGTERM (or after ``--duration`` s of sim time) it stops and prints the
 run's summary as one JSON object on stdout: ``collisions``, ``min_clearance_mm``,
 ``sim_time_s``, ``wall_time_s``, ``commands_done``, ``arms`` (and a few more); with
@@ -29,13 +29,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from clients.scenarios.table3 import TABLE3
-from robots.cell import CellConfig, CellFileError, load_cell
-from robots.frames import tool_pose_mm_deg
-from server.cli.bench_cmd import DEFAULT_CELL
-from server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
-from sim_backend.controller import PathDeviation
-from sim_backend.mli_server import SimServer, solve_start_q
+from cospace.clients.scenarios.table3 import TABLE3
+from cospace.robots.cell import CellConfig, CellFileError, load_cell
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
+from cospace.sim_backend.controller import PathDeviation
+from cospace.sim_backend.mli_server import SimServer, solve_start_q
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -190,10 +190,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     p.add_argument(
         "--cell",
-        type=Path,
-        default=DEFAULT_CELL,
+        type=cell_argument,
+        default=PAPER_CELL,
         metavar="FILE",
-        help=f"cell file (default: {DEFAULT_CELL})",
+        help="cell file or shipped cell name (default: paper)",
     )
     p.add_argument(
         "--speed",

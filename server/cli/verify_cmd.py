@@ -1,8 +1,8 @@
 """``cospace verify random``: randomised ground-truth verification of a cell (see
-:mod:`server.harness.verify`); ``cospace verify faults``: the same under feedback-link and
-controller faults (:mod:`server.harness.faults`); ``cospace verify tcp``: socket and process
+:mod:`cospace.server.harness.verify`); ``cospace verify faults``: the same under feedback-link and
+controller faults (:mod:`cospace.server.harness.faults`); ``cospace verify tcp``: socket and process
 faults over loopback TCP, the daemon and simulator as real processes for SIGKILL
-(:mod:`server.harness.tcp_faults`).  Exit code 0 when no scenario failed (with
+(:mod:`cospace.server.harness.tcp_faults`).  Exit code 0 when no scenario failed (with
 ``--no-avoidance``: when collisions were seen, i.e. the check itself can fail), 1 otherwise."""
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ import sys
 import tempfile
 from pathlib import Path
 
-from robots.cell import CellFileError, load_cell
-from server.cli.bench_cmd import DEFAULT_CELL
-from server.cli.cell_cmd import EXIT_BAD_CELL
-from server.core.methods import METHOD_NAMES
-from server.harness import tcp_faults
-from server.harness.faults import all_kept, fault_matrix, format_table
-from server.harness.verify import VerifyReport, verify_random
+from cospace.robots.cell import CellFileError, load_cell
+from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.cli.cell_cmd import EXIT_BAD_CELL
+from cospace.server.core.methods import METHOD_NAMES
+from cospace.server.harness import tcp_faults
+from cospace.server.harness.faults import all_kept, fault_matrix, format_table
+from cospace.server.harness.verify import VerifyReport, verify_random
 
 
 def run(args: argparse.Namespace) -> int:
@@ -129,7 +129,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p = subparsers.add_parser("verify", help="randomised ground-truth verification")
     sub = p.add_subparsers(dest="verify_command", required=True, metavar="KIND")
     r = sub.add_parser("random", help="random command streams in the lockstep simulator")
-    r.add_argument("--cell", type=Path, default=DEFAULT_CELL, metavar="FILE")
+    r.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
     r.add_argument("--scenarios", type=int, default=100, metavar="N")
     r.add_argument("--seed", type=int, default=1, metavar="S")
     r.add_argument("--method", choices=METHOD_NAMES, default="allocation")
@@ -144,7 +144,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     r.add_argument("--json", action="store_true", help="print one JSON object")
     r.set_defaults(func=run)
     f = sub.add_parser("faults", help="random scenarios under feedback-link faults (the matrix)")
-    f.add_argument("--cell", type=Path, default=DEFAULT_CELL, metavar="FILE")
+    f.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
     f.add_argument("--runs", type=int, default=5, metavar="N", help="runs per fault")
     f.add_argument("--seed", type=int, default=1, metavar="S")
     f.add_argument("--method", choices=METHOD_NAMES, default="allocation")
@@ -153,7 +153,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     t = sub.add_parser(
         "tcp", help="link cut, app disconnect and daemon SIGKILL over loopback TCP (the matrix)"
     )
-    t.add_argument("--cell", type=Path, default=DEFAULT_CELL, metavar="FILE")
+    t.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
     t.add_argument("--runs", type=int, default=3, metavar="N", help="runs per fault")
     t.add_argument(
         "--speed",

@@ -11,7 +11,7 @@ axes in the base frame B, the tool placement) and checked; :meth:`SphericalWrist
 returns None for an arm of another structure (the UR arms: offset wrist), which then uses the
 damped-least-squares IK only.  Poses are in B (m, rad).  The solutions are exact to rounding
 (tested against FK); which one a caller takes, and what it checks, is the caller's business
-(:mod:`server.core.paths` takes the one nearest the previous path sample).
+(:mod:`cospace.server.core.paths` takes the one nearest the previous path sample).
 """
 
 from __future__ import annotations

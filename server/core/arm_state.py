@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from server.core.events import ArmStateName
+from cospace.server.core.events import ArmStateName
 
 Trigger = Literal["release", "blocked", "done", "failed", "queue_empty"]
 

@@ -1,6 +1,6 @@
 """The cell as the planner sees it: arms with kinematics, the common workspace grid, the EWS rule.
 
-Built once from a validated :class:`robots.cell.CellConfig`; immutable afterwards except for
+Built once from a validated :class:`cospace.robots.cell.CellConfig`; immutable afterwards except for
 the Pinocchio ``Data`` workspaces inside each :class:`ArmKinematics`.
 
 Partition (paper §4): the common workspace (CWS) is the box of the cell file, cut into elements
@@ -19,13 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from robots.cell import CellConfig, box_m
-from robots.description import load_robot
-from robots.frames import MM
-from server.core import intsets
-from server.core.grid import VoxelGrid
-from server.core.kinematics import ArmKinematics
-from server.core.paths import (
+from cospace.robots.cell import CellConfig, box_m
+from cospace.robots.description import load_robot
+from cospace.robots.frames import MM
+from cospace.server.core import intsets
+from cospace.server.core.grid import VoxelGrid
+from cospace.server.core.kinematics import ArmKinematics
+from cospace.server.core.paths import (
     SWEEP_MARGIN,
     PathError,
     PathSweep,

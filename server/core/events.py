@@ -1,7 +1,8 @@
 """What the planner returns: actions for the shell to carry out, and events for applications.
 
-The pure core never sends anything itself: every call of :class:`server.core.planner.Planner`
-returns a list of actions, which the daemon (or the lockstep harness) carries out in order:
+The pure core never sends anything itself: every call of
+:class:`cospace.server.core.planner.Planner` returns a list of actions, which the daemon (or the
+lockstep harness) carries out in order:
 
 - :class:`Release`: send ``command`` to ``arm``'s controller now.
 - :class:`Notify`: tell ``arm``'s application (and observers) about ``event``.
@@ -14,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from protocol.commands import ControllerCommand
+from cospace.protocol.commands import ControllerCommand
 
 ArmStateName = Literal["IDLE", "BUSY", "WAIT"]
 

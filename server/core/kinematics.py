@@ -5,8 +5,8 @@ One :class:`ArmKinematics` per arm of a cell: the immutable ``pin.Model`` and it
 joint vectors ``q`` have shape ``(nq,)`` in rad.
 
 Speed: one configuration goes through Pinocchio; many at once (the samples of a path) through
-:class:`server.core.chain.SerialChain` in numpy (``*_batch`` methods).  The IK iteration solves
-its 6x6 system with NumPy's LAPACK gufunc directly: ``np.linalg.solve`` spends ~9 µs of its
+:class:`cospace.server.core.chain.SerialChain` in numpy (``*_batch`` methods).  The IK iteration
+solves its 6x6 system with NumPy's LAPACK gufunc directly: ``np.linalg.solve`` spends ~9 µs of its
 ~10 µs per call in Python-level checks (measured, NumPy 2.4), half an IK iteration.
 """
 
@@ -20,10 +20,10 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from robots.description import TOOL_FRAME, LinkSphereModel, RobotDescription
-from robots.linalg import raw_solve
-from server.core.analytic_ik import SphericalWristIk
-from server.core.chain import SerialChain
+from cospace.robots.description import TOOL_FRAME, LinkSphereModel, RobotDescription
+from cospace.robots.linalg import raw_solve
+from cospace.server.core.analytic_ik import SphericalWristIk
+from cospace.server.core.chain import SerialChain
 
 FloatArray = npt.NDArray[np.float64]
 

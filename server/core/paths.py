@@ -25,8 +25,8 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from server.core.grid import VoxelGrid
-from server.core.kinematics import ArmKinematics
+from cospace.server.core.grid import VoxelGrid
+from cospace.server.core.kinematics import ArmKinematics
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

@@ -1,10 +1,10 @@
 """The planner: the pure, deterministic core between applications and controllers (§3.3).
 
 ``Planner(cell, method)`` keeps, per arm, the queue of commands from its application, the arm's
-state (IDLE / BUSY / WAIT, :mod:`server.core.arm_state`), its last known configuration and the
-common elements it holds (:class:`server.core.reservations.ReservationTable`).  It is driven by
-four calls, each taking the current time ``now`` (s, any monotonic clock) and returning the
-actions to carry out (:mod:`server.core.events`):
+state (IDLE / BUSY / WAIT, :mod:`cospace.server.core.arm_state`), its last known configuration and
+the common elements it holds (:class:`cospace.server.core.reservations.ReservationTable`).  It is
+driven by four calls, each taking the current time ``now`` (s, any monotonic clock) and returning
+the actions to carry out (:mod:`cospace.server.core.events`):
 
 - ``submit(arm, command, now)``: a command from the arm's application;
 - ``feedback(arm, q, now, seq)``: joint angles reported by the arm's controller, with the
@@ -14,7 +14,7 @@ actions to carry out (:mod:`server.core.events`):
   reports measured earlier (late on a slow link) are not mistaken for the arm's position;
 - ``tick(now)``: periodic: feedback watchdogs, deadlock check, retry of waiting commands.
 
-Which command may be released when is the job of the *method* (:mod:`server.core.methods`):
+Which command may be released when is the job of the *method* (:mod:`cospace.server.core.methods`):
 ``none`` (release at once), ``interlock`` (paper §4.1) or ``allocation`` (paper §4.2, §5).
 
 Safety rules kept here for every method that reserves elements:
@@ -39,11 +39,19 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import Command, ControllerCommand, Dwell, Gripper, Origin, PtpMove, TaskEnd
-from server.core import intsets
-from server.core.arm_state import Trigger, transition
-from server.core.cell_model import CellModel, OutOfWorkspace
-from server.core.events import (
+from cospace.protocol.commands import (
+    Command,
+    ControllerCommand,
+    Dwell,
+    Gripper,
+    Origin,
+    PtpMove,
+    TaskEnd,
+)
+from cospace.server.core import intsets
+from cospace.server.core.arm_state import Trigger, transition
+from cospace.server.core.cell_model import CellModel, OutOfWorkspace
+from cospace.server.core.events import (
     Accepted,
     Action,
     ArmStateName,
@@ -60,12 +68,12 @@ from server.core.events import (
     TaskDone,
     Waiting,
 )
-from server.core.paths import PathError, PathSweep
-from server.core.probe import OccupancyProbe
-from server.core.reservations import ReservationTable
+from cospace.server.core.paths import PathError, PathSweep
+from cospace.server.core.probe import OccupancyProbe
+from cospace.server.core.reservations import ReservationTable
 
 if TYPE_CHECKING:
-    from server.core.methods import Method
+    from cospace.server.core.methods import Method
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

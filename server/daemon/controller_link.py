@@ -24,15 +24,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from protocol import messages as m
-from protocol.codes import STATE_MOVING, ReturnId
-from protocol.commands import ControllerCommand
-from protocol.convert import command_to_request, jointpos_to_q
-from protocol.errors import LineTooLong, ProtocolError
-from protocol.framing import LineDecoder, decode_controller_message, encode
+from cospace.protocol import messages as m
+from cospace.protocol.codes import STATE_MOVING, ReturnId
+from cospace.protocol.commands import ControllerCommand
+from cospace.protocol.convert import command_to_request, jointpos_to_q
+from cospace.protocol.errors import LineTooLong, ProtocolError
+from cospace.protocol.framing import LineDecoder, decode_controller_message, encode
 
 if TYPE_CHECKING:
-    from server.daemon.service import PlannerDaemon
+    from cospace.server.daemon.service import PlannerDaemon
 
 log = logging.getLogger("cospace.link")
 

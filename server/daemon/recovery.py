@@ -9,12 +9,12 @@ from the reported position.  This module names that phase and makes it visible:
   unclean one (the journal's last run has no ``stop`` record, or left commands open), then
   ``running`` once every arm's position is known, ``stopping`` during shutdown; ``getStatus``
   reports it with the reason and every arm's status, and ``getState`` sets
-  :data:`~protocol.codes.STATE_RECOVERING` while it is ``starting`` / ``recovering``;
+  :data:`~cospace.protocol.codes.STATE_RECOVERING` while it is ``starting`` / ``recovering``;
 - the log and the audit log say when recovery starts, when each arm's position is read back
   (``position_read_back``) and when releases resume (``recovery_complete``);
 - while recovering, a session that says ``hello`` gets a ``fault`` event ``recovering``
   (active) per arm it follows, and every session gets it cleared when recovery completes;
-- the commands an earlier run left open (:mod:`server.daemon.journal`) are failed with
+- the commands an earlier run left open (:mod:`cospace.server.daemon.journal`) are failed with
   ``daemon_restarted``: each is reported, as a ``failed`` event with ``recovered: true``, to
   the arm's application when it says ``hello`` (and to observers), and listed in
   ``getStatus`` until then and after.
@@ -25,15 +25,15 @@ from __future__ import annotations
 import logging
 from typing import TYPE_CHECKING
 
-from protocol import messages as m
-from protocol.codes import ReturnId, code_name
-from protocol.framing import encode
-from protocol.limits import MAX_ITEMS, MAX_TEXT
-from server.daemon.journal import Entry
+from cospace.protocol import messages as m
+from cospace.protocol.codes import ReturnId, code_name
+from cospace.protocol.framing import encode
+from cospace.protocol.limits import MAX_ITEMS, MAX_TEXT
+from cospace.server.daemon.journal import Entry
 
 if TYPE_CHECKING:
-    from server.daemon.service import PlannerDaemon
-    from server.daemon.session import ClientSession
+    from cospace.server.daemon.service import PlannerDaemon
+    from cospace.server.daemon.session import ClientSession
 
 log = logging.getLogger("cospace.daemon")
 

@@ -1,8 +1,9 @@
-"""The planner daemon: the asyncio shell around the pure :class:`~server.core.planner.Planner`.
+"""The planner daemon: the asyncio shell around the pure
+:class:`~cospace.server.core.planner.Planner`.
 
 One event loop owns everything: the listener for applications and observers, one
-:class:`~server.daemon.session.ClientSession` per connection, one
-:class:`~server.daemon.controller_link.ControllerLink` per arm, and a tick task.  Every call
+:class:`~cospace.server.daemon.session.ClientSession` per connection, one
+:class:`~cospace.server.daemon.controller_link.ControllerLink` per arm, and a tick task.  Every call
 into the planner passes ``now()`` (the loop's monotonic clock since start, times
 ``time_scale`` when the controllers run faster than real time, as ``cospace sim --speed``
 does), and every returned action is carried out by :meth:`apply`: releases go to the arm's
@@ -12,9 +13,9 @@ Shutdown in tiers (SIGTERM/SIGINT): stop accepting connections, stop releasing (
 fail with ``shutting_down``), let motions in flight finish (with a timeout), close sessions and
 links.
 
-Crash safety: with a command journal (:mod:`server.daemon.journal`) every accepted command is
-on disk before its ``OK``; a daemon restarted after being killed reports, through
-:mod:`server.daemon.recovery`, every command that had not ended as failed
+Crash safety: with a command journal (:mod:`cospace.server.daemon.journal`) every accepted command
+is on disk before its ``OK``; a daemon restarted after being killed reports, through
+:mod:`cospace.server.daemon.recovery`, every command that had not ended as failed
 (``daemon_restarted``) and releases nothing until every arm's position is read back.
 """
 
@@ -30,21 +31,21 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from protocol import messages as m
-from protocol.convert import event_to_wire, position_event
-from protocol.framing import encode
-from robots.cell import CellConfig
-from server.core.cell_model import CellModel
-from server.core.events import Action, Notify, PlannerEvent, Release
-from server.core.methods import make_method
-from server.core.planner import Planner
-from server.daemon.audit import AuditLog
-from server.daemon.controller_link import ControllerLink
-from server.daemon.journal import CommandJournal
-from server.daemon.recovery import DaemonState
+from cospace.protocol import messages as m
+from cospace.protocol.convert import event_to_wire, position_event
+from cospace.protocol.framing import encode
+from cospace.robots.cell import CellConfig
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.events import Action, Notify, PlannerEvent, Release
+from cospace.server.core.methods import make_method
+from cospace.server.core.planner import Planner
+from cospace.server.daemon.audit import AuditLog
+from cospace.server.daemon.controller_link import ControllerLink
+from cospace.server.daemon.journal import CommandJournal
+from cospace.server.daemon.recovery import DaemonState
 
 if TYPE_CHECKING:
-    from server.daemon.session import ClientSession
+    from cospace.server.daemon.session import ClientSession
 
 log = logging.getLogger("cospace.daemon")
 
@@ -88,9 +89,9 @@ class PlannerDaemon:
         controllers: per arm ``(host, port)`` of its controller (default: cell file).
         time_scale: planner seconds per wall second (match ``cospace sim --speed``).
         audit_log: file of the audit log (default: the cell file's ``network.audit_log``;
-            see :mod:`server.daemon.audit`).
+            see :mod:`cospace.server.daemon.audit`).
         journal: file of the command journal (default: the cell file's ``network.journal``;
-            see :mod:`server.daemon.journal`).
+            see :mod:`cospace.server.daemon.journal`).
     """
 
     def __init__(
@@ -155,7 +156,7 @@ class PlannerDaemon:
     # --------------------------------------------------------------- lifecycle
     async def start(self) -> None:
         """Listen, connect to the controllers, start ticking."""
-        from server.daemon.session import ClientSession
+        from cospace.server.daemon.session import ClientSession
 
         loop = asyncio.get_running_loop()
         self._t0 = loop.time()
@@ -336,8 +337,8 @@ class PlannerDaemon:
             )
 
     def audit(self, kind: str, session: ClientSession | None = None, **fields: Any) -> None:
-        """Append an audit record (:mod:`server.daemon.audit`) about ``session`` (its serial,
-        peer, role and arm, unless ``fields`` name them)."""
+        """Append an audit record (:mod:`cospace.server.daemon.audit`) about ``session`` (its
+        serial, peer, role and arm, unless ``fields`` name them)."""
         if not self.audit_log.enabled:
             return
         rec: dict[str, Any] = {}

@@ -17,16 +17,16 @@ import logging
 import time
 from typing import TYPE_CHECKING, Any
 
-from protocol import messages as m
-from protocol.codes import (
+from cospace.protocol import messages as m
+from cospace.protocol.codes import (
     STATE_BUFFER_FULL,
     STATE_MOVING,
     STATE_RECOVERING,
     STATE_SERVO_ON,
     ReturnId,
 )
-from protocol.commands import Command
-from protocol.convert import (
+from cospace.protocol.commands import Command
+from cospace.protocol.convert import (
     COMMAND_OPS,
     X_to_carpos,
     planner_cmd_id,
@@ -34,14 +34,14 @@ from protocol.convert import (
     reply_for_rejection,
     to_command,
 )
-from protocol.errors import LineTooLong, ProtocolError
-from protocol.framing import LineDecoder, decode_request, encode
-from server.core.events import Accepted, Notify, Rejected
-from server.core.planner import MAX_QUEUE
-from server.daemon.journal import Entry, JournalError
+from cospace.protocol.errors import LineTooLong, ProtocolError
+from cospace.protocol.framing import LineDecoder, decode_request, encode
+from cospace.server.core.events import Accepted, Notify, Rejected
+from cospace.server.core.planner import MAX_QUEUE
+from cospace.server.daemon.journal import Entry, JournalError
 
 if TYPE_CHECKING:
-    from server.daemon.service import PlannerDaemon
+    from cospace.server.daemon.service import PlannerDaemon
 
 log = logging.getLogger("cospace.session")
 

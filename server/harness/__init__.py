@@ -1,3 +1,3 @@
 """Composition root for benchmarks and verification: wires the pure planner to the lockstep
-simulator.  The only part of ``server`` (with ``server.cli``) that imports ``sim_backend``; the
-planner core and the daemon never do."""
+simulator.  The only part of ``server`` (with ``cospace.server.cli``) that imports ``sim_backend``;
+the planner core and the daemon never do."""

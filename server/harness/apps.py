@@ -3,7 +3,7 @@
 For each case (Table 3 run twice on the paper cell, named ``table3``, and each scenario file of
 ``deploy/scenarios/``) it runs, in the lockstep simulator with MuJoCo ground truth, method
 ``none`` (T1), ``interlock`` (method 1, T2), ``allocation`` (the paper's method 2, T3) and every
-improved method, plus the offline optimum (:mod:`server.harness.oracle`, ``T_oracle``) and
+improved method, plus the offline optimum (:mod:`cospace.server.harness.oracle`, ``T_oracle``) and
 the optimum without timing bets (``T_oracle_untimed``: each command released whole, only once its
 sweep is disjoint from everything the other arm still holds; the best a planner can do that
 knows where the other arm is but not when it will be elsewhere, without splitting motions).  Per
@@ -36,24 +36,22 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from clients.scenarios.format import load_scenario
-from clients.scenarios.table3 import table3_program
-from robots.cell import CellConfig, load_cell
-from server.core.cell_model import CellModel
-from server.core.methods import METHOD_NAMES
-from server.core.methods import make_method as _make_method
-from server.harness.charts import write_chart
-from server.harness.lockstep_run import ProgramStep, RunResult, run_programs
-from server.harness.oracle import DEFAULT_STEP_S, OracleResult, oracle_for_programs
-from server.harness.scenario_run import ScenarioError, _t_max, check_paths, prepare
-from server.harness.scenario_setup import moves, start_configuration
-from server.harness.table4 import q_value
+from cospace.clients.scenarios.format import load_scenario
+from cospace.clients.scenarios.table3 import table3_program
+from cospace.deploy import PAPER_CELL, scenario_file, shipped_scenarios
+from cospace.robots.cell import CellConfig, load_cell
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.methods import METHOD_NAMES
+from cospace.server.core.methods import make_method as _make_method
+from cospace.server.harness.charts import write_chart
+from cospace.server.harness.lockstep_run import ProgramStep, RunResult, run_programs
+from cospace.server.harness.oracle import DEFAULT_STEP_S, OracleResult, oracle_for_programs
+from cospace.server.harness.scenario_run import ScenarioError, _t_max, check_paths, prepare
+from cospace.server.harness.scenario_setup import moves, start_configuration
+from cospace.server.harness.table4 import q_value
 
 FloatArray = npt.NDArray[np.float64]
 
-ROOT = Path(__file__).resolve().parents[2]
-SCENARIO_DIR = ROOT / "deploy" / "scenarios"
-PAPER_CELL = ROOT / "deploy" / "cells" / "paper.toml"
 TABLE3 = "table3"
 SCENARIOS = (
     "candy_serving",
@@ -126,11 +124,11 @@ def load_case(name: str) -> AppCase:
             300.0,
         )
     else:
-        path = SCENARIO_DIR / f"{name}.toml"
-        if not path.is_file():
+        if name not in shipped_scenarios():
             raise ScenarioError(f"no scenario {name!r} (known: {', '.join(SCENARIOS)})")
+        path = scenario_file(name)
         sc = load_scenario(path)
-        from clients.scenarios.format import resolve_cell
+        from cospace.clients.scenarios.format import resolve_cell
 
         config, cell = _cell(resolve_cell(sc, path))
         prep = prepare(sc, path, config, cell)
@@ -204,7 +202,7 @@ def summarise_case(
 ) -> dict[str, Any]:
     """The ``bench apps`` entry of one case from its runs (by method) and its oracles.
 
-    ``untimed`` is the optimum without timing bets (:func:`server.harness.oracle.solve` with
+    ``untimed`` is the optimum without timing bets (:func:`cospace.server.harness.oracle.solve` with
     ``position_only``); ``timing_gap_s`` is how much of the way down to ``T_oracle`` only timing
     knowledge can go on these fixed paths: ``T_oracle_untimed - T_oracle``.
     """
@@ -266,7 +264,7 @@ def run_apps(
     """
     t0 = time.perf_counter()
     for c in cases:
-        if c != TABLE3 and not (SCENARIO_DIR / f"{c}.toml").is_file():
+        if c != TABLE3 and c not in shipped_scenarios():
             raise ScenarioError(f"no scenario {c!r} (known: {', '.join(CASES)})")
     extra = improved_methods() if methods is None else tuple(methods)
     for m in extra:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from server.harness.lockstep_run import ChartBox
+from cospace.server.harness.lockstep_run import ChartBox
 
 COLOURS = {"app": "#9ecae1", "wp": "#fdae6b", "step_aside": "#e6550d"}
 

@@ -1,13 +1,14 @@
 """The feedback fault matrix (``cospace verify faults``).
 
-The random scenarios of :class:`server.harness.verify.ScenarioGenerator` are run in the lockstep
-simulator under each fault of the feedback link (:class:`sim_backend.lockstep.FeedbackFaults`
-plus the link delay): delays of 0 / 50 / 200 / 1000 ms with jitter, 10 % and 50 % of the reports
-dropped, one arm's reports frozen for 2 s, reordered reports (jitter larger than the feedback
-period) and 30 % duplicated reports; and under two faults of a controller that does not follow
-the modelled path (:class:`sim_backend.controller.PathDeviation`): joint interpolation where a
-straight tool line is modelled, and a constant 30 mm error on every tool-pose target (towards
-the cell centre).  Every planner action is observed, and per fault we count:
+The random scenarios of :class:`cospace.server.harness.verify.ScenarioGenerator` are run in the
+lockstep simulator under each fault of the feedback link
+(:class:`cospace.sim_backend.lockstep.FeedbackFaults` plus the link delay): delays of 0 / 50 / 200
+/ 1000 ms with jitter, 10 % and 50 % of the reports dropped, one arm's reports frozen for 2 s,
+reordered reports (jitter larger than the feedback period) and 30 % duplicated reports; and under
+two faults of a controller that does not follow the modelled path
+(:class:`cospace.sim_backend.controller.PathDeviation`): joint interpolation where a straight tool
+line is modelled, and a constant 30 mm error on every tool-pose target (towards the cell centre).
+Every planner action is observed, and per fault we count:
 
 - commands accepted, done and failed (with reasons); *lost* = accepted but neither done nor
   failed at the end of the run (the promise: 0);
@@ -41,15 +42,15 @@ from typing import Any
 
 import numpy as np
 
-from robots.cell import CellConfig
-from server.core.cell_model import CellModel
-from server.core.events import Accepted, Action, Done, Failed, Fault, Notify, Rejected
-from server.core.methods import make_method
-from server.core.planner import Planner
-from server.harness.lockstep_run import run_programs
-from server.harness.verify import ScenarioGenerator, _bound
-from sim_backend.controller import PathDeviation
-from sim_backend.lockstep import FeedbackFaults, LockstepSim
+from cospace.robots.cell import CellConfig
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.events import Accepted, Action, Done, Failed, Fault, Notify, Rejected
+from cospace.server.core.methods import make_method
+from cospace.server.core.planner import Planner
+from cospace.server.harness.lockstep_run import run_programs
+from cospace.server.harness.verify import ScenarioGenerator, _bound
+from cospace.sim_backend.controller import PathDeviation
+from cospace.sim_backend.lockstep import FeedbackFaults, LockstepSim
 
 FREEZE_S = 2.0
 """How long the freeze fault holds one arm's reported configuration (s)."""

@@ -24,17 +24,17 @@ from typing import Any
 
 import numpy as np
 
-from protocol import messages as m
-from protocol.commands import PtpMove
-from protocol.convert import q_to_jointpos
-from protocol.framing import LineDecoder, decode_request, encode
-from robots.cell import CellConfig
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel
-from server.core.events import Release
-from server.core.methods import make_method
-from server.core.planner import Planner
-from server.harness.scenario_setup import start_configuration
+from cospace.protocol import messages as m
+from cospace.protocol.commands import PtpMove
+from cospace.protocol.convert import q_to_jointpos
+from cospace.protocol.framing import LineDecoder, decode_request, encode
+from cospace.robots.cell import CellConfig
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.events import Release
+from cospace.server.core.methods import make_method
+from cospace.server.core.planner import Planner
+from cospace.server.harness.scenario_setup import start_configuration
 
 Stats = dict[str, float]
 
@@ -187,8 +187,8 @@ async def relay_latency(
 ) -> Stats:
     """Application write -> controller read latency (µs) through the daemon on loopback
     (``cold``: the sweep cache emptied before each move, so every admission computes)."""
-    from clients.client import connect
-    from server.daemon.service import PlannerDaemon
+    from cospace.clients.client import connect
+    from cospace.server.daemon.service import PlannerDaemon
 
     q = {
         "arm1": start_configuration(cell, "arm1", A1),

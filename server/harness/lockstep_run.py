@@ -19,15 +19,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import Command, PtpMove, TaskEnd
-from robots.cell import CellConfig
-from server.core.cell_model import CellModel
-from server.core.events import Action, Done, Failed, Notify, Rejected, Release, TaskDone
-from server.core.methods.base import Method
-from server.core.planner import Planner
-from sim_backend import events as sim_events
-from sim_backend.controller import PathDeviation
-from sim_backend.lockstep import FeedbackFaults, LockstepSim
+from cospace.protocol.commands import Command, PtpMove, TaskEnd
+from cospace.robots.cell import CellConfig
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.events import Action, Done, Failed, Notify, Rejected, Release, TaskDone
+from cospace.server.core.methods.base import Method
+from cospace.server.core.planner import Planner
+from cospace.sim_backend import events as sim_events
+from cospace.sim_backend.controller import PathDeviation
+from cospace.sim_backend.lockstep import FeedbackFaults, LockstepSim
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -16,11 +16,11 @@ is a path parameter, the obstacle region is the set of (position of arm 1, posit
 pairs that share an element, and a schedule is a monotone path through the free region whose
 only horizontal or vertical stretches (one arm waits) lie at command boundaries.
 
-**Time model** (that of :mod:`sim_backend.controller`): a command takes
+**Time model** (that of :mod:`cospace.sim_backend.controller`): a command takes
 ``timing.command_overhead_s`` standing still, then its motion; a gripper or dwell command stands
 still for the overhead plus its duration.  A motion follows the trapezoidal law of
-:class:`sim_backend.trajectory.TrapezoidProfile`: with ``a = v_max / t_acc``, path length ``L``
-(m), accel time ``t_a = min(t_acc, sqrt(L / a))``, peak speed ``v_p = a t_a``, duration
+:class:`cospace.sim_backend.trajectory.TrapezoidProfile`: with ``a = v_max / t_acc``, path length
+``L`` (m), accel time ``t_a = min(t_acc, sqrt(L / a))``, peak speed ``v_p = a t_a``, duration
 ``T = 2 t_a + (L - v_p t_a) / v_p``::
 
     s(t) = a t² / 2                      0   <= t < t_a
@@ -55,12 +55,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import Dwell, Gripper, PtpMove, TaskEnd
-from robots.description import load_robot
-from server.core.cell_model import CellModel
-from server.core.paths import PathSweep
-from server.harness.lockstep_run import ProgramStep
-from sim_backend.trajectory import JointLine, ToolLine, TrapezoidProfile
+from cospace.protocol.commands import Dwell, Gripper, PtpMove, TaskEnd
+from cospace.robots.description import load_robot
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.paths import PathSweep
+from cospace.server.harness.lockstep_run import ProgramStep
+from cospace.sim_backend.trajectory import JointLine, ToolLine, TrapezoidProfile
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -227,7 +227,7 @@ def build_timeline(
 ) -> ArmTimeline:
     """The timeline of ``arm`` running ``program`` from ``q_start`` (fixed sweeps, step grid).
 
-    Raises :class:`~server.core.paths.PathError` for a move the planner could not sweep.
+    Raises :class:`~cospace.server.core.paths.PathError` for a move the planner could not sweep.
     """
     ai = cell.arm_index(arm)
     overhead = cell.config.timing.command_overhead_s

@@ -15,9 +15,9 @@ the baseline (2 arms, 25 mm voxels, 1 m³, 300 mm move, HP3J arms):
 - ``move_mm``: 100, 300, 1000 (UR5 arms: an HP3J reaches ~0.7 m, too short for a 1 m line).
 
 For each case the admission, feedback and deadlock-check latencies of method 2 are measured as
-in ``cospace bench latency`` (:func:`server.harness.latency.planner_figures`), with each figure's
-ratio to the first case of its axis.  The lockstep simulator's speed (simulated time over wall
-and over CPU time) is measured for 2, 4 and 8 moving arms with MuJoCo ground truth, and for
+in ``cospace bench latency`` (:func:`cospace.server.harness.latency.planner_figures`), with each
+figure's ratio to the first case of its axis.  The lockstep simulator's speed (simulated time over
+wall and over CPU time) is measured for 2, 4 and 8 moving arms with MuJoCo ground truth, and for
 the paper cell's Table 3 run twice with the planner in the loop (method 2).
 
 Units: the cell files' mm and degrees when building cells, SI inside, µs in the results.
@@ -33,14 +33,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import PtpMove
-from robots.cell import CellConfig, parse_cell
-from robots.frames import MM, tool_pose
-from server.core.cell_model import CellModel
-from server.core.paths import PathError
-from server.harness.latency import Stats, planner_figures
-from server.harness.scenario_setup import SEED_Q
-from sim_backend.lockstep import LockstepSim
+from cospace.protocol.commands import PtpMove
+from cospace.robots.cell import CellConfig, parse_cell
+from cospace.robots.frames import MM, tool_pose
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.paths import PathError
+from cospace.server.harness.latency import Stats, planner_figures
+from cospace.server.harness.scenario_setup import SEED_Q
+from cospace.sim_backend.lockstep import LockstepSim
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -315,11 +315,11 @@ def sim_speed(arms: int, seconds: float, model: str = "hp3j") -> dict[str, Any]:
 
 def lockstep_run_speed() -> dict[str, Any]:
     """The paper cell's Table 3 twice with method 2 in the loop: planner + simulator speed."""
-    from robots.cell import load_cell
-    from server.cli.bench_cmd import DEFAULT_CELL
-    from server.harness.table4 import run_table4
+    from cospace.deploy import PAPER_CELL
+    from cospace.robots.cell import load_cell
+    from cospace.server.harness.table4 import run_table4
 
-    config = load_cell(DEFAULT_CELL)
+    config = load_cell(PAPER_CELL)
     cpu = time.process_time()
     wall = time.perf_counter()
     _, results = run_table4(config, methods=("allocation",))

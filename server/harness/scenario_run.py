@@ -1,11 +1,11 @@
-"""Run a scenario file (:mod:`clients.scenarios.format`) with every method and the oracle.
+"""Run a scenario file (:mod:`cospace.clients.scenarios.format`) with every method and the oracle.
 
 :func:`prepare` turns a validated scenario into the inputs of :func:`run_programs`: per-arm
 :class:`ProgramStep` lists (SI poses, ``after`` flags as ``(arm, task)``), start
 configurations and start delays.  :func:`check_paths` walks every command with the planner's
 own sweep so an unreachable pose or a refused path is reported with the field that holds it.
 :func:`run_scenario` runs each method in the lockstep simulator (MuJoCo ground truth) and the
-offline optimum (:mod:`server.harness.oracle`) and returns one entry of ``bench apps``::
+offline optimum (:mod:`cospace.server.harness.oracle`) and returns one entry of ``bench apps``::
 
     {"name", "priority", "T1", "T2", "T_oracle", "methods": {METHOD: {"T", "Q", "collisions"}}}
 
@@ -26,22 +26,22 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from clients.scenarios.format import Scenario, load_scenario, resolve_cell
-from protocol.commands import Command, Dwell, Gripper, PtpMove, TaskEnd
-from robots.cell import CellConfig, load_cell
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel
-from server.core.methods import METHOD_NAMES, make_method
-from server.core.paths import PathError
-from server.harness.lockstep_run import ProgramStep, RunResult, run_programs
-from server.harness.oracle import (
+from cospace.clients.scenarios.format import Scenario, load_scenario, resolve_cell
+from cospace.protocol.commands import Command, Dwell, Gripper, PtpMove, TaskEnd
+from cospace.robots.cell import CellConfig, load_cell
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.methods import METHOD_NAMES, make_method
+from cospace.server.core.paths import PathError
+from cospace.server.harness.lockstep_run import ProgramStep, RunResult, run_programs
+from cospace.server.harness.oracle import (
     DEFAULT_STEP_S,
     OracleResult,
     build_timeline,
     solve,
 )
-from server.harness.scenario_setup import start_configuration
-from server.harness.table4 import q_value
+from cospace.server.harness.scenario_setup import start_configuration
+from cospace.server.harness.table4 import q_value
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -7,10 +7,10 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import PtpMove
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel
-from server.harness.lockstep_run import ProgramStep
+from cospace.protocol.commands import PtpMove
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
+from cospace.server.harness.lockstep_run import ProgramStep
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -12,13 +12,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from clients.scenarios.table3 import table3_program
-from robots.cell import CellConfig
-from server.core.cell_model import CellModel
-from server.core.methods import make_method
-from server.harness.charts import write_chart
-from server.harness.lockstep_run import RunResult, run_programs
-from server.harness.scenario_setup import moves, start_configuration
+from cospace.clients.scenarios.table3 import table3_program
+from cospace.robots.cell import CellConfig
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.methods import make_method
+from cospace.server.harness.charts import write_chart
+from cospace.server.harness.lockstep_run import RunResult, run_programs
+from cospace.server.harness.scenario_setup import moves, start_configuration
 
 PAPER = {"T1": 23.6, "T2": 40.7, "T3": 35.9, "Q": 0.28}
 """The paper's Table 4 figures (s) and Q."""

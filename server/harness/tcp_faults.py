@@ -1,8 +1,8 @@
 """The fault matrix over TCP (``cospace verify tcp``): faults of sockets and processes.
 
-Three faults, each run against the emulated controllers (:class:`~sim_backend.mli_server.
+Three faults, each run against the emulated controllers (:class:`~cospace.sim_backend.mli_server.
 SimServer`, MuJoCo ground truth) and the planner daemon over loopback sockets, with two
-applications streaming Table 3 moves (``clients.client``):
+applications streaming Table 3 moves (``cospace.clients.client``):
 
 - **link cut**: the daemon's connection to arm1's controller is cut mid-motion (the controller
   side closes it; the arm goes on moving) and restored (the daemon redials);
@@ -47,29 +47,27 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from clients.client import (
+from cospace.clients.client import (
     Client,
     CommandFailed,
     CommandOutcomeUnknown,
     ConnectionLost,
     connect,
 )
-from clients.scenarios.table3 import TABLE3
-from protocol import messages as m
-from protocol.codes import STATE_RECOVERING
-from robots.cell import CellConfig, load_cell
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel
-from server.daemon.service import PlannerDaemon
-from sim_backend.mli_server import SimServer, solve_start_q
+from cospace.clients.scenarios.table3 import TABLE3
+from cospace.protocol import messages as m
+from cospace.protocol.codes import STATE_RECOVERING
+from cospace.robots.cell import CellConfig, load_cell
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
+from cospace.server.daemon.service import PlannerDaemon
+from cospace.sim_backend.mli_server import SimServer, solve_start_q
 
 FloatArray = npt.NDArray[np.float64]
 Key = tuple[int, str, Any]
 """(daemon run, arm, command id as the application sent it): a restarted daemon's sessions
 number their commands from the start again, so ids alone repeat across runs."""
 
-REPO = Path(__file__).resolve().parents[2]
-"""The source tree the subprocesses import (put first on their PYTHONPATH)."""
 TIMEOUT_S = 30.0
 """Wall seconds any single wait of a run may take."""
 FAULTS = ("link cut mid-motion, restored", "app disconnect, commands queued", "daemon SIGKILL")
@@ -381,18 +379,13 @@ class Proc:
         self.proc: asyncio.subprocess.Process | None = None
 
     async def start(self) -> Proc:
-        env = {
-            **os.environ,
-            "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
-            "PYTHONUNBUFFERED": "1",
-        }
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         with self.log.open("ab") as err:
             self.proc = await asyncio.create_subprocess_exec(
                 sys.executable,
                 "-m",
-                "server.cli",
+                "cospace.server.cli",
                 *self.args,
-                cwd=str(REPO),
                 env=env,
                 stdout=asyncio.subprocess.PIPE,
                 stderr=err,

@@ -21,15 +21,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import Command, Dwell, Gripper, PtpMove
-from robots.cell import CellConfig
-from robots.frames import DEG, tool_pose
-from server.core.cell_model import CellModel
-from server.core.methods import make_method
-from server.core.paths import PathError
-from server.core.trapezoid import move_duration
-from server.harness.lockstep_run import ProgramStep, run_programs
-from server.harness.scenario_setup import SEED_Q
+from cospace.protocol.commands import Command, Dwell, Gripper, PtpMove
+from cospace.robots.cell import CellConfig
+from cospace.robots.frames import DEG, tool_pose
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.methods import make_method
+from cospace.server.core.paths import PathError
+from cospace.server.core.trapezoid import move_duration
+from cospace.server.harness.lockstep_run import ProgramStep, run_programs
+from cospace.server.harness.scenario_setup import SEED_Q
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

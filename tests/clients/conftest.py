@@ -19,7 +19,6 @@ import pytest_asyncio
 from tests.clients.fake_server import FakeServer
 
 REPO = Path(__file__).resolve().parents[2]
-PAPER_CELL = REPO / "deploy" / "cells" / "paper.toml"
 CREDENTIALS = {"arm1": "arm1-demo-secret", "arm2": "arm2-demo-secret"}
 OBSERVER_CREDENTIAL = "observer-demo-secret"
 

@@ -1,6 +1,6 @@
 """A small fake planner daemon for client tests: real TCP on 127.0.0.1, the real wire format.
 
-It speaks the application side of the MLI with ``protocol.framing`` (decode requests, encode
+It speaks the application side of the MLI with ``cospace.protocol.framing`` (decode requests, encode
 replies and events) and emulates just enough of the planner: ``hello`` with credentials,
 queued commands per arm executed one after another (``accepted``, ``started``, ``done``
 events, a few ms each), ``taskDone`` when a ``taskEnd`` reaches the head of the queue, events
@@ -16,10 +16,10 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from protocol import messages as m
-from protocol.codes import ReturnId
-from protocol.errors import ProtocolError
-from protocol.framing import LineDecoder, decode_request, encode
+from cospace.protocol import messages as m
+from cospace.protocol.codes import ReturnId
+from cospace.protocol.errors import ProtocolError
+from cospace.protocol.framing import LineDecoder, decode_request, encode
 
 HOME_Q = (0.0, 0.3, -0.3, 0.0, -1.2, 0.0)
 TOOL_POSE = m.CarPosWithElbow(

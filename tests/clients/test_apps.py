@@ -10,15 +10,16 @@ from collections.abc import Sequence
 import numpy as np
 import pytest
 
-from clients.apps import assembly, bin_picking, candy
-from clients.apps.common import Endpoint, PoseMmDeg, TaskPlan, poses_of
-from clients.client import Client
-from protocol import messages as m
-from protocol.convert import carpos_to_X
-from robots.cell import load_cell
-from robots.frames import tool_pose_mm_deg, tool_pose_to_mm_deg
-from server.core.cell_model import CellModel
-from tests.clients.conftest import CREDENTIALS, OBSERVER_CREDENTIAL, PAPER_CELL
+from cospace.clients.apps import assembly, bin_picking, candy
+from cospace.clients.apps.common import Endpoint, PoseMmDeg, TaskPlan, poses_of
+from cospace.clients.client import Client
+from cospace.deploy import PAPER_CELL
+from cospace.protocol import messages as m
+from cospace.protocol.convert import carpos_to_X
+from cospace.robots.cell import load_cell
+from cospace.robots.frames import tool_pose_mm_deg, tool_pose_to_mm_deg
+from cospace.server.core.cell_model import CellModel
+from tests.clients.conftest import CREDENTIALS, OBSERVER_CREDENTIAL
 from tests.clients.fake_server import FakeServer
 
 IK_SEED_Q = np.array([0.0, 0.3, -0.3, 0.0, -1.2, 0.0])

@@ -11,10 +11,11 @@ from pathlib import Path
 
 import pytest
 
-from clients.client import Client
-from protocol import messages as m
-from server.cli import build_parser
-from server.cli.client_cmd import (
+from cospace.clients.client import Client
+from cospace.deploy import PAPER_CELL
+from cospace.protocol import messages as m
+from cospace.server.cli import build_parser
+from cospace.server.cli.client_cmd import (
     EXIT_BAD_INPUT,
     EXIT_CONNECTION,
     EXIT_FAILED,
@@ -22,7 +23,7 @@ from server.cli.client_cmd import (
     EXIT_REFUSED,
     amain,
 )
-from tests.clients.conftest import CREDENTIALS, PAPER_CELL
+from tests.clients.conftest import CREDENTIALS
 from tests.clients.fake_server import FAIL_DWELL_S, FakeServer
 
 COSPACE = Path(sys.executable).parent / "cospace"
@@ -201,7 +202,7 @@ async def test_no_server_and_missing_arm(capsys: pytest.CaptureFixture[str]) -> 
 
 
 def test_status_lines_say_recovering() -> None:
-    from clients.format import format_status, state_bits
+    from cospace.clients.format import format_status, state_bits
 
     st = m.PlannerStatus(
         state="recovering",

@@ -8,7 +8,7 @@ import asyncio
 import numpy as np
 import pytest
 
-from clients.client import (
+from cospace.clients.client import (
     Client,
     CommandFailed,
     CommandOutcomeUnknown,
@@ -16,9 +16,9 @@ from clients.client import (
     ConnectionLost,
     connect,
 )
-from protocol import messages as m
-from protocol.codes import ReturnId
-from robots.frames import tool_pose_mm_deg
+from cospace.protocol import messages as m
+from cospace.protocol.codes import ReturnId
+from cospace.robots.frames import tool_pose_mm_deg
 from tests.clients.conftest import CREDENTIALS, OBSERVER_CREDENTIAL
 from tests.clients.fake_server import FAIL_DWELL_S, HOME_Q, FakeServer
 

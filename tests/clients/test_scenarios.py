@@ -7,18 +7,18 @@ from pathlib import Path
 
 import pytest
 
-from clients.scenarios.catalogue import NAMES, header, scenario
-from clients.scenarios.format import (
-    SCENARIOS_DIR,
+from cospace.clients.scenarios.catalogue import NAMES, header, scenario
+from cospace.clients.scenarios.format import (
     ScenarioFileError,
     dumps_toml,
     load_scenario,
     parse_scenario,
     write_scenario,
 )
-from robots.cell import load_cell
-from server.core.cell_model import CellModel
-from server.harness.scenario_run import check_paths, prepare
+from cospace.deploy import scenarios_dir
+from cospace.robots.cell import load_cell
+from cospace.server.core.cell_model import CellModel
+from cospace.server.harness.scenario_run import check_paths, prepare
 
 CELL = Path(__file__).resolve().parents[2] / "deploy" / "cells" / "paper.toml"
 
@@ -74,7 +74,7 @@ def test_seed_changes_random_scenarios(name: str) -> None:
 @pytest.mark.parametrize("name", NAMES)
 def test_shipped_files_are_the_generated_ones(name: str) -> None:
     sc = scenario(name)
-    shipped = SCENARIOS_DIR / f"{name}.toml"
+    shipped = scenarios_dir() / f"{name}.toml"
     assert shipped.read_text(encoding="utf-8") == dumps_toml(sc, header(sc))
     assert load_scenario(shipped) == sc
 

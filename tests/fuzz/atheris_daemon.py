@@ -23,12 +23,12 @@ import atheris
 # keep the numpy arrays of its element comparisons alive (the process grew by ~10 MB per 1000
 # inputs), and the core's rules are verified elsewhere; the protocol layer and the session code
 # are what hostile bytes reach.
-import server.core.methods
-import server.core.planner
+import cospace.server.core.methods
+import cospace.server.core.planner
 
-with atheris.instrument_imports(include=["protocol", "server.daemon"]):
-    import protocol.framing  # noqa: F401
-    import server.daemon.session  # noqa: F401
+with atheris.instrument_imports(include=["cospace.protocol", "cospace.server.daemon"]):
+    import cospace.protocol.framing
+    import cospace.server.daemon.session  # noqa: F401
 
 from tests.fuzz.live_daemon import TEMPLATES, LiveDaemon
 

@@ -34,15 +34,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from clients.client import Client, connect
-from clients.scenarios.table3 import TABLE3
-from protocol.limits import MAX_LINE
-from robots.cell import load_cell
-from robots.frames import tool_pose_mm_deg
-from server.daemon.service import PlannerDaemon
-from sim_backend.mli_server import SimServer, solve_start_q
+from cospace.clients.client import Client, connect
+from cospace.clients.scenarios.table3 import TABLE3
+from cospace.deploy import PAPER_CELL
+from cospace.protocol.limits import MAX_LINE
+from cospace.robots.cell import load_cell
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.daemon.service import PlannerDaemon
+from cospace.sim_backend.mli_server import SimServer, solve_start_q
 
-PAPER_CELL = Path(__file__).resolve().parents[2] / "deploy" / "cells" / "paper.toml"
 ANSWER_TIMEOUT_S = 5.0
 """Wall seconds the daemon may take to answer the sentinel after one input."""
 MEMORY_BOUND_BYTES = 64 << 20

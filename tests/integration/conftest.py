@@ -1,5 +1,5 @@
-"""Integration rig: the emulated controllers (:class:`~sim_backend.mli_server.SimServer`), the
-planner daemon and clients, all in the test's event loop over real loopback sockets on
+"""Integration rig: the emulated controllers (:class:`~cospace.sim_backend.mli_server.SimServer`),
+the planner daemon and clients, all in the test's event loop over real loopback sockets on
 ephemeral ports.
 
 Every async test here runs under plain asyncio and under uvloop (the
@@ -16,7 +16,6 @@ import gc
 import json
 import time
 from collections.abc import AsyncIterator, Callable, Collection
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,14 +23,15 @@ import numpy.typing as npt
 import pytest
 import pytest_asyncio
 
-from clients.client import Client, connect
-from clients.scenarios.table3 import TABLE3
-from protocol import messages as m
-from robots.cell import CellConfig, load_cell
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel
-from server.daemon.service import PlannerDaemon
-from sim_backend.mli_server import SimServer, solve_start_q
+from cospace.clients.client import Client, connect
+from cospace.clients.scenarios.table3 import TABLE3
+from cospace.deploy import PAPER_CELL
+from cospace.protocol import messages as m
+from cospace.robots.cell import CellConfig, load_cell
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
+from cospace.server.daemon.service import PlannerDaemon
+from cospace.sim_backend.mli_server import SimServer, solve_start_q
 from tests.sim_backend.conftest import pytest_asyncio_loop_factories
 
 __all__ = ["pytest_asyncio_loop_factories"]
@@ -39,7 +39,6 @@ __all__ = ["pytest_asyncio_loop_factories"]
 FloatArray = npt.NDArray[np.float64]
 Msg = dict[str, Any]
 
-PAPER_CELL = Path(__file__).resolve().parents[2] / "deploy" / "cells" / "paper.toml"
 ARMS = ("arm1", "arm2")
 SPEED = 20.0
 """Sim (and planner) seconds per wall second: Table 3 once takes ~1.5 s of wall time."""

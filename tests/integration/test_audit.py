@@ -13,10 +13,10 @@ from typing import Any
 
 import pytest
 
-from robots.cell import CellConfig
-from server.core.cell_model import CellModel
-from server.daemon.audit import AuditLog
-from server.daemon.service import ConfigurationError, PlannerDaemon
+from cospace.robots.cell import CellConfig
+from cospace.server.core.cell_model import CellModel
+from cospace.server.daemon.audit import AuditLog
+from cospace.server.daemon.service import ConfigurationError, PlannerDaemon
 
 from .conftest import TIMEOUT_S, Rig, table3_X
 

@@ -10,8 +10,8 @@ from typing import Any
 
 import pytest
 
-from clients.client import Client
-from clients.scenarios.table3 import table3_program
+from cospace.clients.client import Client
+from cospace.clients.scenarios.table3 import table3_program
 
 from .conftest import Rig, is_event
 

@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import pytest
 
-from sim_backend.controller import PathDeviation
+from cospace.sim_backend.controller import PathDeviation
 
 from .conftest import Rig, is_event, table3_X
 

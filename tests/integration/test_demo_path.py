@@ -7,8 +7,8 @@ import asyncio
 
 import pytest
 
-from clients.client import Client
-from clients.scenarios.table3 import table3_program
+from cospace.clients.client import Client
+from cospace.clients.scenarios.table3 import table3_program
 
 from .conftest import Rig
 

@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from clients.client import Client, CommandFailed, CommandRefused, ConnectionLost
-from sim_backend.mli_server import SimServer
+from cospace.clients.client import Client, CommandFailed, CommandRefused, ConnectionLost
+from cospace.sim_backend.mli_server import SimServer
 
 from .conftest import (
     ARMS,

@@ -6,9 +6,10 @@
   failed ``daemon_restarted`` to each arm's application at its ``hello`` (and to observers),
   then runs normally once every arm is read back standing.
 - With real processes: ``cospace sim`` and ``cospace serve`` as subprocesses, the daemon
-  SIGKILLed while an arm moves and started again (``server.harness.tcp_faults.sigkill_run``):
-  no collision, every command accepted before the kill ends done or failed with a reason,
-  every arm read back before the first release after the restart.
+  SIGKILLed while an arm moves and started again
+  (``cospace.server.harness.tcp_faults.sigkill_run``): no collision, every command accepted before
+  the kill ends done or failed with a reason, every arm read back before the first release after
+  the restart.
 """
 
 from __future__ import annotations
@@ -21,11 +22,12 @@ from typing import Any
 
 import pytest
 
-from protocol.codes import STATE_RECOVERING
-from server.daemon.journal import CommandJournal, Entry
-from server.harness.tcp_faults import sigkill_run
+from cospace.deploy import PAPER_CELL
+from cospace.protocol.codes import STATE_RECOVERING
+from cospace.server.daemon.journal import CommandJournal, Entry
+from cospace.server.harness.tcp_faults import sigkill_run
 
-from .conftest import PAPER_CELL, TIMEOUT_S, FakeController, Rig, is_event
+from .conftest import TIMEOUT_S, FakeController, Rig, is_event
 
 
 def killed_run_journal(path: Path) -> None:

@@ -7,7 +7,7 @@ import asyncio
 
 import pytest
 
-from clients.client import CommandRefused
+from cospace.clients.client import CommandRefused
 
 from .conftest import TIMEOUT_S, Rig, is_event, table3_X
 

@@ -2,16 +2,16 @@
 ``RealtimeSim.advance``: whenever the loop's condition says a sampling instant is due, advancing
 to the loop's target must simulate it; otherwise the loop spins without progress.
 
-Both count due instants in steps (``sim_backend.mli_server.next_chunk``); an earlier loop that
-compared seconds with a 1e-9 s tolerance spun forever when the clock landed just short of one.
+Both count due instants in steps (``cospace.sim_backend.mli_server.next_chunk``); an earlier loop
+that compared seconds with a 1e-9 s tolerance spun forever when the clock landed just short of one.
 """
 
 from __future__ import annotations
 
 import pytest
 
-from robots.cell import CellConfig
-from sim_backend.mli_server import SimServer, next_chunk
+from cospace.robots.cell import CellConfig
+from cospace.sim_backend.mli_server import SimServer, next_chunk
 
 
 @pytest.mark.parametrize("short_by_s", [0.0, 5e-11, 5e-10, 1e-6])

@@ -7,10 +7,10 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
-from robots.cell import CellConfig
-from server.cli import main
-from server.core.cell_model import CellModel
-from server.harness.tcp_faults import (
+from cospace.robots.cell import CellConfig
+from cospace.server.cli import main
+from cospace.server.core.cell_model import CellModel
+from cospace.server.harness.tcp_faults import (
     FAULTS,
     TcpRow,
     all_kept,

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from protocol import messages as m
-from protocol.codes import ReturnId
+from cospace.protocol import messages as m
+from cospace.protocol.codes import ReturnId
 
 ROT_DOWN = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))
 

@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-from protocol.codes import ReturnId
-from protocol.errors import LineTooLong, ProtocolError
-from protocol.framing import (
+from cospace.protocol.codes import ReturnId
+from cospace.protocol.errors import LineTooLong, ProtocolError
+from cospace.protocol.framing import (
     decode_controller_message,
     decode_event,
     decode_reply,
@@ -16,7 +16,7 @@ from protocol.framing import (
     decode_server_message,
     encode,
 )
-from protocol.limits import MAX_DEPTH, MAX_LINE
+from cospace.protocol.limits import MAX_DEPTH, MAX_LINE
 
 POSE = [[1, 0, 0, 0.3], [0, -1, 0, -0.25], [0, 0, -1, 0.2]]
 

@@ -7,10 +7,10 @@ import typing
 import numpy as np
 import pytest
 
-from protocol import commands as cmds
-from protocol import messages as m
-from protocol.codes import REJECT_RC, ReturnId
-from protocol.convert import (
+from cospace.protocol import commands as cmds
+from cospace.protocol import messages as m
+from cospace.protocol.codes import REJECT_RC, ReturnId
+from cospace.protocol.convert import (
     PLANNER_EVENT_NAMES,
     X_to_carpos,
     carpos_to_X,
@@ -21,10 +21,10 @@ from protocol.convert import (
     reply_for_rejection,
     to_command,
 )
-from protocol.errors import LocalProtocolError, ProtocolError
-from protocol.framing import decode_event, encode
-from robots.frames import tool_pose_mm_deg
-from server.core import events as pe
+from cospace.protocol.errors import LocalProtocolError, ProtocolError
+from cospace.protocol.framing import decode_event, encode
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core import events as pe
 from tests.protocol import samples
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from protocol import messages as m
-from protocol.codes import ReturnId, code_name
+from cospace.protocol import messages as m
+from cospace.protocol.codes import ReturnId, code_name
 
 DOC = (Path(__file__).resolve().parents[2] / "docs" / "protocol.md").read_text(encoding="utf-8")
 
@@ -28,8 +28,12 @@ def test_not_implemented_ops_are_real_ops() -> None:
 def test_example_exchanges_are_real() -> None:
     """Every ``←`` line decodes; every ``→`` line the decoder rejects is answered, in the doc,
     with exactly the reply the decoder builds."""
-    from protocol.errors import ProtocolError
-    from protocol.framing import decode_controller_message, decode_request, decode_server_message
+    from cospace.protocol.errors import ProtocolError
+    from cospace.protocol.framing import (
+        decode_controller_message,
+        decode_request,
+        decode_server_message,
+    )
 
     lines = [ln for ln in DOC.splitlines() if ln.startswith(("→ ", "← "))]
     assert len(lines) > 50

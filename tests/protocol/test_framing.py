@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from protocol import messages as m
-from protocol.codes import ReturnId
-from protocol.errors import LineTooLong, LocalProtocolError, ProtocolError
-from protocol.framing import LineDecoder, decode_request, decode_server_message, encode
+from cospace.protocol import messages as m
+from cospace.protocol.codes import ReturnId
+from cospace.protocol.errors import LineTooLong, LocalProtocolError, ProtocolError
+from cospace.protocol.framing import LineDecoder, decode_request, decode_server_message, encode
 
 
 def test_lines_across_arbitrary_chunks() -> None:

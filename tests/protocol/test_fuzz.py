@@ -7,9 +7,9 @@ import json
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol import messages as m
-from protocol.errors import LineTooLong, ProtocolError
-from protocol.framing import (
+from cospace.protocol import messages as m
+from cospace.protocol.errors import LineTooLong, ProtocolError
+from cospace.protocol.framing import (
     LineDecoder,
     decode_controller_message,
     decode_event,

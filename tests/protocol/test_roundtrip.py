@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-from protocol import messages as m
-from protocol.errors import ProtocolError
-from protocol.framing import (
+from cospace.protocol import messages as m
+from cospace.protocol.errors import ProtocolError
+from cospace.protocol.framing import (
     decode_controller_message,
     decode_event,
     decode_reply,

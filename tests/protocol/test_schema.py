@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-from protocol import messages as m
-from protocol.schema import SCHEMA_KEYS
-from server.cli import build_parser, main
+from cospace.protocol import messages as m
+from cospace.protocol.schema import SCHEMA_KEYS
+from cospace.server.cli import build_parser, main
 
 
 def test_protocol_schema_command(capsys: pytest.CaptureFixture[str]) -> None:

@@ -2,8 +2,8 @@
 
 People type cell files in mm and degrees; these tests check that the usual slips (a missing
 section, a length in metres, two bases on top of each other, a typo in a model name) are caught
-by :func:`robots.cell.parse_cell` / :func:`robots.cell.load_cell` with a
-:class:`robots.cell.CellFileError` whose message names the offending field.
+by :func:`cospace.robots.cell.parse_cell` / :func:`cospace.robots.cell.load_cell` with a
+:class:`cospace.robots.cell.CellFileError` whose message names the offending field.
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from robots.cell import CellConfig, CellFileError, load_cell, parse_cell
+from cospace.deploy import PAPER_CELL
+from cospace.robots.cell import CellConfig, CellFileError, load_cell, parse_cell
 
 REPO = Path(__file__).resolve().parents[2]
-PAPER_CELL = REPO / "deploy" / "cells" / "paper.toml"
 
 
 @pytest.fixture(scope="module")

@@ -16,14 +16,15 @@ import numpy.typing as npt
 import pinocchio as pin
 import pytest
 
-import robots
-from robots.cell import CellFileError, load_cell
-from robots.description import TOOL_FRAME, RobotDescription, capsules_from_mj_model
+from cospace import robots
+from cospace.deploy import cells_dir
+from cospace.robots.cell import CellFileError, load_cell
+from cospace.robots.description import TOOL_FRAME, RobotDescription, capsules_from_mj_model
 
 FloatArray = npt.NDArray[np.float64]
 
 REPO = Path(__file__).resolve().parents[2]
-CELLS = REPO / "deploy" / "cells"
+CELLS = cells_dir()
 MODELS = robots.known_models()
 N_Q = 50
 DEFAULT_SPHERE_RADIUS = 0.05
@@ -221,8 +222,14 @@ def test_link_spheres_cover_collision_geometry(name: str) -> None:
 
 @pytest.mark.parametrize("name", ["hp3j", "upj"])
 def test_mjcf_capsules_are_the_collision_geoms(name: str) -> None:
+    """The planner reads the capsules with Pinocchio's MJCF parser; MuJoCo's reading (the
+    simulator's) gives the same capsules, ends in the same order, within rounding."""
     desc = robots.load_robot(name)
-    assert desc.capsules == capsules_from_mj_model(_mj_model(name))
+    mj = capsules_from_mj_model(_mj_model(name))
+    assert [(c.frame, c.radius) for c in desc.capsules] == [(c.frame, c.radius) for c in mj]
+    ours = np.array([[c.p0, c.p1] for c in desc.capsules])
+    theirs = np.array([[c.p0, c.p1] for c in mj])
+    np.testing.assert_allclose(ours, theirs, rtol=0.0, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", ["ur3", "ur5"])
@@ -334,7 +341,7 @@ def test_two_arms_attach_into_one_world() -> None:
 def test_unknown_model_raises() -> None:
     with pytest.raises(robots.UnknownRobotModel, match="unknown robot model 'ur10'"):
         robots.load_robot("ur10")
-    from robots.urdf_arms import ur_description
+    from cospace.robots.urdf_arms import ur_description
 
     with pytest.raises(robots.UnknownRobotModel):
         ur_description("hp3j")

@@ -1,4 +1,4 @@
-"""robots.urdf_arms: locating example-robot-data, STL reading, capsule fitting (m, rad)."""
+"""cospace.robots.urdf_arms: locating example-robot-data, STL reading, capsule fitting (m, rad)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robots.urdf_arms import (
+from cospace.robots.urdf_arms import (
     GRIPPER_OFFSET,
     fit_capsule,
     read_stl_vertices,

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import pytest
 
-from server.cli import build_parser, main
-from server.cli.sim_cmd import parse_off_path
-from sim_backend.controller import PathDeviation
+from cospace.deploy import PAPER_CELL
+from cospace.server.cli import build_parser, main
+from cospace.server.cli.sim_cmd import parse_off_path
+from cospace.sim_backend.controller import PathDeviation
 
 REPO = Path(__file__).resolve().parents[2]
-PAPER_CELL = REPO / "deploy" / "cells" / "paper.toml"
 
 
 def test_subcommands_registered() -> None:
@@ -87,7 +87,7 @@ def test_cell_show_bad_file_as_a_script(tmp_path: Path) -> None:
     text = text[: text.index("[workspace]")] + text[text.index("[timing]") :]
     p.write_text(text, encoding="utf-8")
     proc = subprocess.run(
-        [sys.executable, "-m", "server.cli", "cell", "show", str(p)],
+        [sys.executable, "-m", "cospace.server.cli", "cell", "show", str(p)],
         capture_output=True,
         text=True,
         cwd=tmp_path,
@@ -115,8 +115,18 @@ def test_bench_kinematics_table(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_bench_bad_cell(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "kinematics", "--cell", str(tmp_path / "none.toml")]) == 2
-    assert "no such cell file" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # an argument error, from argparse: exit code 2
+        main(["bench", "kinematics", "--cell", str(tmp_path / "none.toml")])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "no such cell file" in err and "shipped: four_arms, paper," in err
+
+
+def test_a_shipped_cell_is_named_by_its_name(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["cell", "show", "ur_pair", "--json"]) == 0
+    assert '"ur5"' in capsys.readouterr().out
+    args = build_parser().parse_args(["bench", "table4", "--cell", "three_arms"])
+    assert args.cell == PAPER_CELL.parent / "three_arms.toml"
 
 
 def test_off_path_option_of_cospace_sim() -> None:

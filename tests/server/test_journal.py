@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from server.daemon import journal as jm
-from server.daemon.journal import CommandJournal, Entry, JournalError
+from cospace.server.daemon import journal as jm
+from cospace.server.daemon.journal import CommandJournal, Entry, JournalError
 
 
 def entry(j: CommandJournal, cmd: str, wire: int | str, op: str = "dwell") -> Entry:

@@ -6,18 +6,18 @@ from __future__ import annotations
 import asyncio
 import tomllib
 from collections.abc import Callable, Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import pytest
 
-from clients.scenarios.table3 import TABLE3
-from robots.cell import CellConfig, load_cell, parse_cell
-from robots.description import load_robot
-from robots.frames import DEG, tool_pose_mm_deg
-from sim_backend.ik import ArmKinematics
+from cospace.clients.scenarios.table3 import TABLE3
+from cospace.deploy import PAPER_CELL
+from cospace.robots.cell import CellConfig, load_cell, parse_cell
+from cospace.robots.description import load_robot
+from cospace.robots.frames import DEG, tool_pose_mm_deg
+from cospace.sim_backend.ik import ArmKinematics
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -36,8 +36,6 @@ def pytest_asyncio_loop_factories(
     factories["uvloop"] = uvloop.new_event_loop
     return factories
 
-
-PAPER_CELL = Path(__file__).resolve().parents[2] / "deploy" / "cells" / "paper.toml"
 
 TOOL_DOWN_HOME = np.array([0.0, 0.0, 0.0, 0.0, -90.0, 180.0]) * DEG
 """A tool-down rest configuration of both paper arms (B lowers the flange, T turns x_T to +x)."""

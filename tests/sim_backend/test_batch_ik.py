@@ -6,17 +6,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol.commands import PtpMove
-from robots.cell import CellConfig
-from robots.description import load_robot
-from sim_backend.batch_ik import BatchChain
-from sim_backend.controller import (
+from cospace.protocol.commands import PtpMove
+from cospace.robots.cell import CellConfig
+from cospace.robots.description import load_robot
+from cospace.sim_backend.batch_ik import BatchChain
+from cospace.sim_backend.controller import (
     PATH_ORIENTATION_TOLERANCE,
     PATH_POSITION_TOLERANCE,
     EmulatedController,
 )
-from sim_backend.ik import ArmKinematics
-from sim_backend.trajectory import rotation_log
+from cospace.sim_backend.ik import ArmKinematics
+from cospace.sim_backend.trajectory import rotation_log
 
 from .conftest import FloatArray, table3_pose
 

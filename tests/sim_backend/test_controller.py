@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol.commands import Dwell, Gripper, PtpMove
-from robots.cell import CellConfig
-from robots.description import load_robot
-from robots.frames import tool_pose_mm_deg
-from sim_backend.controller import EmulatedController, PathDeviation
-from sim_backend.events import ControllerEvent, Done, Failed, Started
-from sim_backend.ik import ArmKinematics
-from sim_backend.trajectory import ToolLine, TrapezoidProfile
+from cospace.protocol.commands import Dwell, Gripper, PtpMove
+from cospace.robots.cell import CellConfig
+from cospace.robots.description import load_robot
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.sim_backend.controller import EmulatedController, PathDeviation
+from cospace.sim_backend.events import ControllerEvent, Done, Failed, Started
+from cospace.sim_backend.ik import ArmKinematics
+from cospace.sim_backend.trajectory import ToolLine, TrapezoidProfile
 
 from .conftest import FloatArray, cell_variant, table3_pose
 

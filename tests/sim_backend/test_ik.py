@@ -7,11 +7,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from clients.scenarios.table3 import TABLE3
-from robots.cell import CellConfig
-from robots.description import TOOL_FRAME, load_robot
-from robots.frames import tool_pose_mm_deg
-from sim_backend.ik import ArmKinematics
+from cospace.clients.scenarios.table3 import TABLE3
+from cospace.robots.cell import CellConfig
+from cospace.robots.description import TOOL_FRAME, load_robot
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.sim_backend.ik import ArmKinematics
 
 from .conftest import TOOL_DOWN_HOME
 

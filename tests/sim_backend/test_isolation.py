@@ -9,7 +9,7 @@ import sys
 def test_sim_backend_never_imports_server() -> None:
     code = (
         "import sys, sim_backend, sim_backend.lockstep, sim_backend.scene, "
-        "sim_backend.realtime, sim_backend.mli_server; "
+        "cospace.sim_backend.realtime, sim_backend.mli_server; "
         "bad = sorted(m for m in sys.modules if m == 'server' or m.startswith('server.')); "
         "print(bad); sys.exit(1 if bad else 0)"
     )

@@ -9,11 +9,11 @@ import time
 import numpy as np
 import pytest
 
-from clients.scenarios.table3 import table3_program
-from protocol.commands import Dwell, PtpMove
-from robots.cell import CellConfig
-from robots.frames import tool_pose_mm_deg
-from sim_backend.events import (
+from cospace.clients.scenarios.table3 import table3_program
+from cospace.protocol.commands import Dwell, PtpMove
+from cospace.robots.cell import CellConfig
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.sim_backend.events import (
     CollisionEvent,
     Done,
     Failed,
@@ -21,7 +21,7 @@ from sim_backend.events import (
     SimEvent,
     event_key,
 )
-from sim_backend.lockstep import FeedbackFaults, LockstepSim
+from cospace.sim_backend.lockstep import FeedbackFaults, LockstepSim
 
 from .conftest import FloatArray, table3_pose
 

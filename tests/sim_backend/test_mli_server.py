@@ -22,15 +22,16 @@ import numpy as np
 import pytest
 import pytest_asyncio
 
-from protocol.commands import Dwell, PtpMove
-from protocol.convert import X_to_carpos
-from protocol.limits import MAX_LINE
-from robots.cell import CellConfig
-from sim_backend.events import Done, Feedback
-from sim_backend.mli_server import SimServer, solve_start_q
-from sim_backend.realtime import RealtimeSim
+from cospace.deploy import PAPER_CELL
+from cospace.protocol.commands import Dwell, PtpMove
+from cospace.protocol.convert import X_to_carpos
+from cospace.protocol.limits import MAX_LINE
+from cospace.robots.cell import CellConfig
+from cospace.sim_backend.events import Done, Feedback
+from cospace.sim_backend.mli_server import SimServer, solve_start_q
+from cospace.sim_backend.realtime import RealtimeSim
 
-from .conftest import PAPER_CELL, FloatArray, table3_pose
+from .conftest import FloatArray, table3_pose
 
 SPEED = 20.0
 """Sim seconds per wall second in these tests."""
@@ -455,7 +456,7 @@ def test_cli_prints_and_writes_the_summary_on_sigint(tmp_path: Path) -> None:
     cmd = [
         sys.executable,
         "-m",
-        "server.cli",
+        "cospace.server.cli",
         "sim",
         "--cell",
         str(PAPER_CELL),

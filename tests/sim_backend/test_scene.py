@@ -9,8 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from robots.cell import CellConfig
-from sim_backend.scene import CellScene
+from cospace.robots.cell import CellConfig
+from cospace.sim_backend.scene import CellScene
 
 from .conftest import TOOL_DOWN_HOME, FloatArray, q_at, table3_pose
 
@@ -95,7 +95,7 @@ def test_ground_truth_is_collisions_and_pair_distances(paper_cell: CellConfig) -
     """The one-read query equals the two separate ones, touching or apart, 2 and 3 arms."""
     from pathlib import Path
 
-    from robots.cell import load_cell
+    from cospace.robots.cell import load_cell
 
     three = Path(__file__).resolve().parents[2] / "deploy" / "cells" / "three_arms.toml"
     cells = [paper_cell, load_cell(three)]

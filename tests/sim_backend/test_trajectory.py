@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from robots.cell import TimingConfig
-from robots.frames import MM, rpy_to_matrix, tool_pose_mm_deg
-from sim_backend.trajectory import (
+from cospace.robots.cell import TimingConfig
+from cospace.robots.frames import MM, rpy_to_matrix, tool_pose_mm_deg
+from cospace.sim_backend.trajectory import (
     JointLine,
     ToolLine,
     TrapezoidProfile,

@@ -6,17 +6,17 @@
   deadlock step-aside (paper §4.2, §5).
 - ``lookahead``: method 2 with waiting positions kept off earlier arms' next motions.
 - ``timed``: method 2 with waiting positions chosen and timed by expected arrival
-  (:mod:`server.core.methods.timed`).
+  (:mod:`cospace.server.core.methods.timed`).
 """
 
 from __future__ import annotations
 
-from server.core.methods.allocation import Allocation
-from server.core.methods.base import Decision, Method
-from server.core.methods.interlock import Interlock
-from server.core.methods.lookahead import Lookahead
-from server.core.methods.none import NoAvoidance
-from server.core.methods.timed import Timed
+from cospace.server.core.methods.allocation import Allocation
+from cospace.server.core.methods.base import Decision, Method
+from cospace.server.core.methods.interlock import Interlock
+from cospace.server.core.methods.lookahead import Lookahead
+from cospace.server.core.methods.none import NoAvoidance
+from cospace.server.core.methods.timed import Timed
 
 METHOD_NAMES = ("none", "interlock", "allocation", "lookahead", "timed")
 

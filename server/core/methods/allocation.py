@@ -5,7 +5,8 @@ motion whose elements meet another arm's reservation waits.  Before waiting, the
 its *waiting position* (WP): the sample of the path closest to the target such that the path
 from the current position up to it is free (§4.2.3 Step 3) — once per command, as the paper
 does; from the WP it waits for the rest.  As the arm moves, the planner frees the elements the
-rest of the motion no longer needs (done by :class:`server.core.planner.Planner` from feedback).
+rest of the motion no longer needs (done by :class:`cospace.server.core.planner.Planner` from
+feedback).
 
 Deadlock (§5): (1) arms that WAIT on each other in a cycle of the wait-for graph, or (2) a
 WAITing arm blocked by an IDLE arm (no command to run, so it would never free anything).  One
@@ -29,20 +30,20 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import PtpMove
-from server.core import intsets
-from server.core.events import Action, Notify, Waiting
-from server.core.methods.base import Decision, Method
-from server.core.methods.step_aside import (
+from cospace.protocol.commands import PtpMove
+from cospace.server.core import intsets
+from cospace.server.core.events import Action, Notify, Waiting
+from cospace.server.core.methods.base import Decision, Method
+from cospace.server.core.methods.step_aside import (
     StepAside,
     StepAsideSearch,
     free_prefix,
     prefix_sweep,
 )
-from server.core.paths import PathSweep
+from cospace.server.core.paths import PathSweep
 
 if TYPE_CHECKING:
-    from server.core.planner import ArmRecord
+    from cospace.server.core.planner import ArmRecord
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]

@@ -5,12 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from protocol.commands import ControllerCommand, PtpMove
-from server.core.paths import PathSweep
+from cospace.protocol.commands import ControllerCommand, PtpMove
+from cospace.server.core.paths import PathSweep
 
 if TYPE_CHECKING:
-    from server.core.events import Action
-    from server.core.planner import ArmRecord, Planner
+    from cospace.server.core.events import Action
+    from cospace.server.core.planner import ArmRecord, Planner
 
 
 @dataclass(frozen=True)

@@ -18,12 +18,12 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Literal
 
-from protocol.commands import ControllerCommand, PtpMove
-from server.core.methods.base import Decision, Method
-from server.core.paths import PathSweep
+from cospace.protocol.commands import ControllerCommand, PtpMove
+from cospace.server.core.methods.base import Decision, Method
+from cospace.server.core.paths import PathSweep
 
 if TYPE_CHECKING:
-    from server.core.planner import ArmRecord
+    from cospace.server.core.planner import ArmRecord
 
 CommandClass = Literal["external", "internal", "pass"]
 

@@ -18,15 +18,15 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import PtpMove
-from server.core import intsets
-from server.core.methods.allocation import Allocation
-from server.core.methods.base import Decision
-from server.core.methods.step_aside import prefix_sweep
-from server.core.paths import PathError, PathSweep
+from cospace.protocol.commands import PtpMove
+from cospace.server.core import intsets
+from cospace.server.core.methods.allocation import Allocation
+from cospace.server.core.methods.base import Decision
+from cospace.server.core.methods.step_aside import prefix_sweep
+from cospace.server.core.paths import PathError, PathSweep
 
 if TYPE_CHECKING:
-    from server.core.planner import ArmRecord
+    from cospace.server.core.planner import ArmRecord
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]

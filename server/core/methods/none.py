@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from protocol.commands import PtpMove
-from server.core.methods.base import Decision, Method
-from server.core.paths import PathSweep
+from cospace.protocol.commands import PtpMove
+from cospace.server.core.methods.base import Decision, Method
+from cospace.server.core.paths import PathSweep
 
 if TYPE_CHECKING:
-    from server.core.planner import ArmRecord
+    from cospace.server.core.planner import ArmRecord
 
 
 class NoAvoidance(Method):

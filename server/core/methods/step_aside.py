@@ -6,8 +6,8 @@ how many of the elements the waiters need the arm still occupies where it ends; 
 lines toward the arm's home pose; joint poses sampled from a fixed seed.  When the blocking arm
 has no free way out at all, :meth:`StepAsideSearch.retreat` finds a waiter's step-aside that
 clears one.  Every candidate move is swept (refined at both ends, see
-:meth:`server.core.cell_model.CellModel.sweep`) and offered only if its whole sweep is free for
-the arm and stays in its workspace: the release rule is the planner's, never relaxed here.
+:meth:`cospace.server.core.cell_model.CellModel.sweep`) and offered only if its whole sweep is free
+for the arm and stays in its workspace: the release rule is the planner's, never relaxed here.
 Units: m, rad, s; frames: W.
 """
 
@@ -19,13 +19,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import PtpMove
-from server.core import intsets
-from server.core.paths import PathError, PathSweep
-from server.core.trapezoid import move_duration
+from cospace.protocol.commands import PtpMove
+from cospace.server.core import intsets
+from cospace.server.core.paths import PathError, PathSweep
+from cospace.server.core.trapezoid import move_duration
 
 if TYPE_CHECKING:
-    from server.core.planner import Planner
+    from cospace.server.core.planner import Planner
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]

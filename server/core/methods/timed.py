@@ -13,9 +13,9 @@ is reserved first, elements are freed only from feedback or completion, deadlock
 by a step-aside as the last resort):
 
 - *Forecast*: from each other arm's motion in flight (its progress and the trapezoid timing,
-  :func:`server.core.trapezoid.move_duration`) and its next queued commands, the expected time
-  (s) each element it holds will be freed.  Only used to *choose*; an element is still used only
-  once the reservation table says it is free.
+  :func:`cospace.server.core.trapezoid.move_duration`) and its next queued commands, the expected
+  time (s) each element it holds will be freed.  Only used to *choose*; an element is still used
+  only once the reservation table says it is free.
 - *WP by cost*: for the blocked head motion the arm compares waiting where it stands (expected
   arrival: the time the whole path is free plus the whole motion) with every WP sample ``w`` up
   to method 2's WP (expected arrival: the later of reaching ``w`` and the rest of the path being
@@ -35,16 +35,16 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import Dwell, Gripper, PtpMove, TaskEnd
-from server.core import intsets
-from server.core.methods.base import Decision
-from server.core.methods.lookahead import Lookahead
-from server.core.methods.step_aside import prefix_sweep
-from server.core.paths import PathSweep
-from server.core.trapezoid import move_duration
+from cospace.protocol.commands import Dwell, Gripper, PtpMove, TaskEnd
+from cospace.server.core import intsets
+from cospace.server.core.methods.base import Decision
+from cospace.server.core.methods.lookahead import Lookahead
+from cospace.server.core.methods.step_aside import prefix_sweep
+from cospace.server.core.paths import PathSweep
+from cospace.server.core.trapezoid import move_duration
 
 if TYPE_CHECKING:
-    from server.core.planner import ArmRecord
+    from cospace.server.core.planner import ArmRecord
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]

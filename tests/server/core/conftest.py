@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robots.cell import load_cell
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel
+from cospace.robots.cell import load_cell
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
 
 CELLS = Path(__file__).resolve().parents[3] / "deploy" / "cells"
 SEED_Q = np.array([0.0, 0.3, -0.3, 0.0, -1.2, 0.0])

@@ -13,11 +13,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import Command, ControllerCommand, PtpMove
-from server.core.cell_model import CellModel
-from server.core.events import Action, Notify, Release
-from server.core.planner import Planner
-from server.core.trapezoid import move_duration
+from cospace.protocol.commands import Command, ControllerCommand, PtpMove
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.events import Action, Notify, Release
+from cospace.server.core.planner import Planner
+from cospace.server.core.trapezoid import move_duration
 
 FloatArray = npt.NDArray[np.float64]
 

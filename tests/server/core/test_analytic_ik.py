@@ -8,12 +8,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from clients.scenarios.table3 import TABLE3
-from robots.description import TOOL_FRAME, load_robot
-from robots.frames import tool_pose_mm_deg
-from server.core.analytic_ik import SphericalWristIk
-from server.core.cell_model import CellModel
-from server.core.paths import _follow_iterative, _LinearConfigAt
+from cospace.clients.scenarios.table3 import TABLE3
+from cospace.robots.description import TOOL_FRAME, load_robot
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.analytic_ik import SphericalWristIk
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.paths import _follow_iterative, _LinearConfigAt
 
 SEED = np.array([0.0, 0.3, -0.3, 0.0, -1.2, 0.0])
 

@@ -15,14 +15,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from clients.scenarios.table3 import TABLE3
-from robots.cell import load_cell, parse_cell
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel, OutOfWorkspace
-from server.core.paths import PathError
+from cospace.clients.scenarios.table3 import TABLE3
+from cospace.deploy import PAPER_CELL
+from cospace.robots.cell import load_cell, parse_cell
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel, OutOfWorkspace
+from cospace.server.core.paths import PathError
 
 REPO = Path(__file__).resolve().parents[3]
-PAPER_CELL = REPO / "deploy" / "cells" / "paper.toml"
 SEED = np.array([0.0, 0.3, -0.3, 0.0, -1.2, 0.0])
 
 

@@ -13,12 +13,12 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from protocol.commands import Dwell, PtpMove
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel
-from server.core.events import Action, Fault, Release
-from server.core.methods import Allocation
-from server.core.planner import Planner
+from cospace.protocol.commands import Dwell, PtpMove
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.events import Action, Fault, Release
+from cospace.server.core.methods import Allocation
+from cospace.server.core.planner import Planner
 from tests.server.core.conftest import q_at
 
 FloatArray = npt.NDArray[np.float64]

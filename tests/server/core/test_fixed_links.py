@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from server.core.cell_model import CellModel, OutOfWorkspace
+from cospace.server.core.cell_model import CellModel, OutOfWorkspace
 
 
 def test_fixed_occupancy_is_occupied_in_every_configuration(three_arm_cell: CellModel) -> None:

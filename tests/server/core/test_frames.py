@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from robots.frames import (
+from cospace.robots.frames import (
     DEG,
     MM,
     R_TOOL_DOWN,

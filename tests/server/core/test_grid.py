@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from server.core.grid import VoxelGrid
+from cospace.server.core.grid import VoxelGrid
 
 
 @st.composite
@@ -138,7 +138,7 @@ def test_occupied_segments_equals_labelled(
     mask_limit: int, runs_from: int, data: st.DataObject
 ) -> None:
     """Per element the first and last segment: stencil mask, z runs, and sorting."""
-    import server.core.grid as grid_module
+    import cospace.server.core.grid as grid_module
 
     saved = grid_module.SEGMENT_MASK_LIMIT, grid_module.RUNS_MIN_STENCIL
     grid_module.SEGMENT_MASK_LIMIT, grid_module.RUNS_MIN_STENCIL = mask_limit, runs_from

@@ -11,16 +11,16 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import initialize
 
-from clients.scenarios.table3 import table3_program
-from protocol.commands import PtpMove
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel
-from server.core.events import Release
-from server.core.methods import METHOD_NAMES, Timed, make_method
-from server.core.methods.base import Decision
-from server.core.methods.timed import time_at_fraction
-from server.core.planner import Planner
-from server.core.trapezoid import move_duration
+from cospace.clients.scenarios.table3 import table3_program
+from cospace.protocol.commands import PtpMove
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.events import Release
+from cospace.server.core.methods import METHOD_NAMES, Timed, make_method
+from cospace.server.core.methods.base import Decision
+from cospace.server.core.methods.timed import time_at_fraction
+from cospace.server.core.planner import Planner
+from cospace.server.core.trapezoid import move_duration
 from tests.server.core.conftest import q_at
 from tests.server.core.ideal_controller import IdealCell
 from tests.server.core.test_planner_stateful import PlannerMachine, start_q

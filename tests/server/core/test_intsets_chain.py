@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from robots.description import load_robot
-from server.core import intsets
-from server.core.kinematics import ArmKinematics
+from cospace.robots.description import load_robot
+from cospace.server.core import intsets
+from cospace.server.core.kinematics import ArmKinematics
 
 ints = st.lists(st.integers(0, 60), max_size=40)
 

@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.commands import Dwell, PtpMove
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel
-from server.core.events import Action, Fault, Notify, Release
-from server.core.methods import Allocation, make_method
-from server.core.planner import Planner
-from server.harness.lockstep_run import ProgramStep, run_programs
+from cospace.protocol.commands import Dwell, PtpMove
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.events import Action, Fault, Notify, Release
+from cospace.server.core.methods import Allocation, make_method
+from cospace.server.core.planner import Planner
+from cospace.server.harness.lockstep_run import ProgramStep, run_programs
 from tests.server.core.conftest import q_at
 
 C11 = (300.0, -250.0, 330.0, 0.0, 0.0, 0.0)

@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.scenarios.table3 import TABLE3
-from robots.cell import load_cell
-from robots.frames import rotation_angle, tool_pose_mm_deg
-from server.core.cell_model import CellModel
-from server.core.kinematics import IK_POSITION_TOL, ArmKinematics
+from cospace.clients.scenarios.table3 import TABLE3
+from cospace.deploy import PAPER_CELL
+from cospace.robots.cell import load_cell
+from cospace.robots.frames import rotation_angle, tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.kinematics import IK_POSITION_TOL, ArmKinematics
 
 REPO = Path(__file__).resolve().parents[3]
-PAPER_CELL = REPO / "deploy" / "cells" / "paper.toml"
 SEED = np.array([0.0, 0.3, -0.3, 0.0, -1.2, 0.0])
 """A 'tool roughly down, in front of the base' configuration (rad)."""
 

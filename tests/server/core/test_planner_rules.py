@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.scenarios.table3 import table3_program
-from protocol.commands import Dwell, Gripper, PtpMove, TaskEnd
-from robots.frames import tool_pose_mm_deg
-from server.core.arm_state import IllegalTransition, transition
-from server.core.cell_model import CellModel
-from server.core.events import (
+from cospace.clients.scenarios.table3 import table3_program
+from cospace.protocol.commands import Dwell, Gripper, PtpMove, TaskEnd
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.arm_state import IllegalTransition, transition
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.events import (
     Accepted,
     Done,
     Failed,
@@ -21,9 +21,9 @@ from server.core.events import (
     TaskDone,
     Waiting,
 )
-from server.core.methods import Allocation, Interlock, NoAvoidance, make_method
-from server.core.methods.step_aside import StepAsideSearch
-from server.core.planner import Planner
+from cospace.server.core.methods import Allocation, Interlock, NoAvoidance, make_method
+from cospace.server.core.methods.step_aside import StepAsideSearch
+from cospace.server.core.planner import Planner
 from tests.server.core.conftest import q_at
 from tests.server.core.ideal_controller import IdealCell
 
@@ -302,7 +302,7 @@ def test_no_avoidance_releases_immediately(paper_cell) -> None:  # type: ignore[
 
 
 def test_cancel_queued_fails_unreleased_and_keeps_inflight(paper_cell) -> None:  # type: ignore[no-untyped-def]
-    from server.core.events import Failed
+    from cospace.server.core.events import Failed
 
     p = started_planner(paper_cell, Allocation())
     acts = p.submit("arm1", move("a", C12), 0.0)
@@ -317,7 +317,7 @@ def test_cancel_queued_fails_unreleased_and_keeps_inflight(paper_cell) -> None: 
 
 
 def test_link_loss_holds_everything_until_position_is_read_back(paper_cell) -> None:  # type: ignore[no-untyped-def]
-    from server.core.events import Failed
+    from cospace.server.core.events import Failed
 
     p = started_planner(paper_cell, Allocation())
     p.submit("arm1", move("a", C12), 0.0)
@@ -360,7 +360,7 @@ def test_tracking_margin_widens_every_reservation(paper_cell) -> None:  # type: 
 def test_unresolved_deadlock_is_reported_once_and_step_asides_are_capped(  # type: ignore[no-untyped-def]
     paper_cell, monkeypatch
 ) -> None:
-    import server.core.methods.allocation as allocation_module
+    import cospace.server.core.methods.allocation as allocation_module
 
     monkeypatch.setattr(allocation_module, "MAX_STEP_ASIDES", 0)
     p, ic = _park_arm2_in_arm1s_way(paper_cell)
@@ -404,7 +404,7 @@ def test_an_unresolved_deadlock_fails_the_waiting_command_after_the_bound(  # ty
 ) -> None:
     """Bounded waiting: a command no step-aside can free fails with code ``deadlock`` after
     ``deadlock_fail_s`` (not before), and the arm goes on with its next command."""
-    import server.core.methods.allocation as allocation_module
+    import cospace.server.core.methods.allocation as allocation_module
 
     monkeypatch.setattr(allocation_module, "MAX_STEP_ASIDES", 0)
     limit = paper_cell.config.timing.deadlock_fail_s

@@ -11,11 +11,11 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
-from protocol.commands import Dwell, Gripper, PtpMove
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel
-from server.core.methods import Allocation
-from server.core.planner import Planner
+from cospace.protocol.commands import Dwell, Gripper, PtpMove
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.methods import Allocation
+from cospace.server.core.planner import Planner
 from tests.server.core.conftest import SEED_Q
 from tests.server.core.ideal_controller import IdealCell
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.core import intsets
-from server.core.cell_model import CellModel
-from server.core.probe import OccupancyProbe, lipschitz
+from cospace.server.core import intsets
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.probe import OccupancyProbe, lipschitz
 
 
 def test_lipschitz_bounds_sphere_speed(paper_cell: CellModel) -> None:

@@ -22,14 +22,14 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from clients.scenarios.table3 import TABLE3
-from robots.cell import parse_cell
-from robots.frames import tool_pose_mm_deg
-from server.core.cell_model import CellModel
-from server.core.paths import PathError, PathSweep
+from cospace.clients.scenarios.table3 import TABLE3
+from cospace.deploy import PAPER_CELL
+from cospace.robots.cell import parse_cell
+from cospace.robots.frames import tool_pose_mm_deg
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.paths import PathError, PathSweep
 
 REPO = Path(__file__).resolve().parents[3]
-PAPER_CELL = REPO / "deploy" / "cells" / "paper.toml"
 SEED = np.array([0.0, 0.3, -0.3, 0.0, -1.2, 0.0])
 DENSE_STEP = 1e-3
 """True-path sampling: 1 mm of tool travel (linear) or of the fastest sphere centre (joint)."""

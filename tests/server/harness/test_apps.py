@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from server.cli import main
-from server.harness.apps import CASES, SCENARIOS, TABLE3, improved_methods, run_apps
+from cospace.server.cli import main
+from cospace.server.harness.apps import CASES, SCENARIOS, TABLE3, improved_methods, run_apps
 
 
 def test_cases_are_table3_and_the_eight_scenarios() -> None:

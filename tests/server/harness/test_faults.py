@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from server.cli import main
-from server.core.cell_model import CellModel
-from server.harness.faults import (
+from cospace.server.cli import main
+from cospace.server.core.cell_model import CellModel
+from cospace.server.harness.faults import (
     FaultRow,
     all_kept,
     default_specs,

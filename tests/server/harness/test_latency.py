@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from server.cli import main
+from cospace.server.cli import main
 
 
 def test_bench_latency_json_keys(capsys: pytest.CaptureFixture[str]) -> None:

@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.scenarios.catalogue import scenario
-from clients.scenarios.table3 import table3_program
-from robots.cell import load_cell
-from server.cli import main
-from server.core.cell_model import CellModel
-from server.core.methods import METHOD_NAMES
-from server.harness.oracle import (
+from cospace.clients.scenarios.catalogue import scenario
+from cospace.clients.scenarios.table3 import table3_program
+from cospace.robots.cell import load_cell
+from cospace.server.cli import main
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.methods import METHOD_NAMES
+from cospace.server.harness.oracle import (
     ArmTimeline,
     OracleError,
     OracleResult,
@@ -22,9 +22,9 @@ from server.harness.oracle import (
     oracle_for_programs,
     solve,
 )
-from server.harness.scenario_run import oracle, prepare
-from server.harness.scenario_setup import moves, start_configuration
-from server.harness.table4 import run_table4
+from cospace.server.harness.scenario_run import oracle, prepare
+from cospace.server.harness.scenario_setup import moves, start_configuration
+from cospace.server.harness.table4 import run_table4
 
 CELL = Path(__file__).resolve().parents[3] / "deploy" / "cells" / "paper.toml"
 H = 0.1
@@ -162,7 +162,7 @@ def test_untimed_oracle_lies_between_the_oracle_and_serial_order(paper_cell: Cel
     timed = oracle_for_programs(paper_cell, programs, q0)
     untimed = oracle_for_programs(paper_cell, programs, q0, position_only=True)
     assert timed.makespan_s < untimed.makespan_s
-    from server.harness.oracle import build_timeline
+    from cospace.server.harness.oracle import build_timeline
 
     tls = [build_timeline(paper_cell, a, programs[a], q0[a], untimed.step_s) for a in arms]
     _no_conflict(untimed, *tls)
@@ -189,7 +189,7 @@ def test_table3_oracle_between_t1_and_method_2(paper_cell: CellModel) -> None:
 
 
 def test_scenario_dependencies_hold_in_the_schedule(paper_cell: CellModel) -> None:
-    from server.harness.oracle import build_timeline
+    from cospace.server.harness.oracle import build_timeline
 
     prep = prepare(scenario("handover"), None, paper_cell.config, paper_cell)
     res = oracle(prep)

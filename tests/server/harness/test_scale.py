@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from server.cli import main
-from server.harness.scale import bench_scale, format_scale, ring_cell
+from cospace.server.cli import main
+from cospace.server.harness.scale import bench_scale, format_scale, ring_cell
 
 
 def test_scale_structure_on_small_cases() -> None:

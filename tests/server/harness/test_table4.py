@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from robots.cell import load_cell
-from server.cli import main
-from server.harness.table4 import PAPER, q_value, run_table4
+from cospace.robots.cell import load_cell
+from cospace.server.cli import main
+from cospace.server.harness.table4 import PAPER, q_value, run_table4
 
 CELL = Path(__file__).resolve().parents[3] / "deploy" / "cells" / "paper.toml"
 

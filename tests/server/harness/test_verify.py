@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from robots.cell import load_cell
-from server.cli import main
-from server.harness.verify import ScenarioGenerator, VerifyReport, verify_random
+from cospace.robots.cell import load_cell
+from cospace.server.cli import main
+from cospace.server.harness.verify import ScenarioGenerator, VerifyReport, verify_random
 
 CELLS = Path(__file__).resolve().parents[3] / "deploy" / "cells"
 
