@@ -12,32 +12,68 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-SUBCOMMAND_MODULES = (
-    "cospace.server.cli.cell_cmd",
-    "cospace.server.cli.bench_cmd",
-    "cospace.server.cli.protocol_cmd",
-    "cospace.server.cli.client_cmd",
-    "cospace.server.cli.serve_cmd",
-    "cospace.server.cli.demo_cmd",
-    "cospace.server.cli.verify_cmd",
-    "cospace.server.cli.sim_cmd",
+SUBCOMMANDS = (
+    ("cell", "cospace.server.cli.cell_cmd"),
+    ("bench", "cospace.server.cli.bench_cmd"),
+    ("protocol", "cospace.server.cli.protocol_cmd"),
+    ("client", "cospace.server.cli.client_cmd"),
+    ("serve", "cospace.server.cli.serve_cmd"),
+    ("demo", "cospace.server.cli.demo_cmd"),
+    ("verify", "cospace.server.cli.verify_cmd"),
+    ("sim", "cospace.server.cli.sim_cmd"),
 )
+"""(subcommand, module registering it).  Each module exposes ``register(subparsers)``."""
+
+OPTIONAL_DEPENDENCIES = {
+    "pinocchio": "planner",
+    "example_robot_data": "planner",
+    "mujoco": "sim",
+    "matplotlib": "sim",
+}
+"""Import name of a dependency of an extra -> that extra (``pyproject.toml``).  The plain
+``pip install cospace`` holds the client library, the protocol and ``cospace client`` /
+``cospace protocol``; a subcommand whose module needs more is still listed, and says which
+extra to install."""
+
+
+def _missing_text(command: str, missing: str) -> str:
+    extra = OPTIONAL_DEPENDENCIES[missing]
+    return (
+        f"cospace {command} needs {missing}, which this installation lacks: "
+        f"pip install 'cospace[{extra}]' (or 'cospace[all]')"
+    )
+
+
+_UNAVAILABLE: dict[str, str] = {}
+"""Subcommand -> why it cannot run here (filled by :func:`build_parser`)."""
+
+
+def _needs_extra(
+    sub: argparse._SubParsersAction[argparse.ArgumentParser], command: str, missing: str
+) -> None:
+    extra = OPTIONAL_DEPENDENCIES[missing]
+    text = _missing_text(command, missing)
+    sub.add_parser(command, help=f"(not installed: needs cospace[{extra}])", description=text)
+    _UNAVAILABLE[command] = text
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every available subcommand registered."""
+    """The argument parser with every subcommand registered (one whose optional dependencies
+    are not installed is registered as a stub that names the extra to install)."""
     parser = argparse.ArgumentParser(
         prog="cospace",
         description="On-line collision avoidance planner for PTP-command arms sharing a workspace.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in SUBCOMMAND_MODULES:
+    for command, name in SUBCOMMANDS:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as err:
-            if err.name == name:
-                continue  # subcommand not built yet
-            raise
+            missing = (err.name or "").split(".")[0]
+            if missing not in OPTIONAL_DEPENDENCIES:
+                raise
+            _needs_extra(sub, command, missing)
+            continue
         module.register(sub)
     return parser
 
@@ -45,8 +81,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``cospace`` console script; returns the process exit code."""
     parser = build_parser()
-    args = parser.parse_args(argv)
-    result: int = args.func(args)
+    words = list(sys.argv[1:] if argv is None else argv)
+    if words and words[0] in _UNAVAILABLE:
+        print(_UNAVAILABLE[words[0]], file=sys.stderr)
+        return 2
+    args = parser.parse_args(words)
+    try:
+        result: int = args.func(args)
+    except ModuleNotFoundError as err:  # a lazy import of an extra's dependency
+        missing = (err.name or "").split(".")[0]
+        if missing not in OPTIONAL_DEPENDENCIES:
+            raise
+        print(_missing_text(words[0], missing), file=sys.stderr)
+        return 2
     return result
 
 

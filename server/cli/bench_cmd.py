@@ -31,6 +31,13 @@ import numpy.typing as npt
 
 from cospace.robots.cell import CellFileError
 from cospace.robots.frames import MM
+from cospace.server.cli import (
+    bench_apps,
+    bench_latency,
+    bench_scale,
+    bench_scenarios,
+    bench_table4,
+)
 from cospace.server.cli.args import PAPER_CELL, cell_argument
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK, build_cell
 from cospace.server.core.cell_model import CellModel
@@ -211,12 +218,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help=f"timed calls per metric (default {DEFAULT_REPEAT}; the sweep uses N/10, at least 5)",
     )
     kin.set_defaults(func=run_kinematics)
-    from cospace.server.cli import bench_apps, bench_scenarios, bench_table4
-
     bench_table4.register_bench(sub)
     bench_scenarios.register_bench(sub)
     bench_apps.register_bench(sub)
-    from cospace.server.cli import bench_latency, bench_scale
-
     bench_latency.register_bench(sub)
     bench_scale.register_bench(sub)
