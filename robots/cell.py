@@ -23,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from cospace.deploy import UnknownShippedFile, cell_file
 from cospace.robots.description import known_models, load_robot
 from cospace.robots.frames import DEG, MM, pose_from_xyzrpy
+from cospace.robots.stopping import StopData
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -62,6 +63,25 @@ class ArmConfig(_Model):
     """Configuration the arm rests in before its first command (degrees); default: all zero."""
     controller: str | None = None
     """``host:port`` of this arm's controller endpoint (simulator or real adapter)."""
+    stop: StopData | None = None
+    """Declared stopping behaviour (``[arms.stop]``; :mod:`cospace.robots.stopping`): from the
+    controller's data sheet or measured, never guessed."""
+    emulated_stop: StopData | None = None
+    """How the *emulated* controller really stops (``[arms.emulated_stop]``; read only by the
+    simulator): default what ``stop`` declares.  Set apart to emulate a controller that stops
+    worse than its cell declares."""
+
+    @model_validator(mode="after")
+    def _stop_units(self) -> ArmConfig:
+        want = "mm" if self.path_model == "linear" else "deg"
+        for name in ("stop", "emulated_stop"):
+            data: StopData | None = getattr(self, name)
+            if data is not None and data.distance_unit != want:
+                raise ValueError(
+                    f"{name}: an arm with path_model = {self.path_model!r} gives "
+                    f"stop_distance_{want} (its path is measured in {want})"
+                )
+        return self
 
     @field_validator("model")
     @classmethod

@@ -4,13 +4,16 @@ for the wall-clock MLI server (:mod:`cospace.sim_backend.mli_server`).
 :class:`~cospace.sim_backend.controller.EmulatedController` executes its FIFO queue to the end; a
 real controller also obeys MCI's ``pause()``, ``resume()`` and ``stop()``.  Here:
 
-- **pause**: the arm holds where it is at the last sampling instant (no deceleration ramp: an
-  emulation), the executing command and the queue wait; commands keep arriving.
-- **resume**: the executing command continues from where it was held, shifted in time by the
-  length of the pause; queued commands follow.
-- **stop**: every queued (and arriving) command is discarded; a moving arm decelerates along its
-  path to rest within at most ``timing.accel_time_s`` (the controller's rated deceleration at
-  full speed); a gripper action or a dwell ends at once.  The executing command and every
+- **pause**: after the controller's true hold latency the arm brakes along its path per its
+  true stop data (:mod:`cospace.robots.stopping`: stop time and distance against speed) and
+  rests there; the executing command and the queue wait; commands keep arriving.
+- **resume**: the held motion re-accelerates along the rest of the same path at the rated rate
+  and then follows its own profile; a command held before it moved (gripper, dwell, the
+  controller's overhead) continues shifted by the length of the pause; queued commands follow.
+- **stop**: every queued (and arriving) command is discarded; a moving arm brakes along its
+  path to rest per the true stop data (with no stop data declared: within
+  ``timing.accel_time_s``, the rated deceleration at full speed); a gripper action or a dwell
+  ends at once.  The executing command and every
   discarded one are reported as :class:`~cospace.sim_backend.events.Failed` (reason ``stopped``).
 
 Time is discrete as in the base class: requests act at the last simulated sampling instant
@@ -26,6 +29,8 @@ import numpy.typing as npt
 
 from cospace.protocol.commands import Gripper
 from cospace.robots.cell import ArmConfig, CellConfig, TimingConfig
+from cospace.robots.frames import DEG, MM
+from cospace.robots.stopping import StopData, ramp_only
 from cospace.sim_backend.controller import (
     MOTION_QUEUE_LIMIT,
     EmulatedController,
@@ -44,7 +49,14 @@ STOPPED_REASON = "stopped"
 
 
 class InterruptibleController(EmulatedController):
-    """An :class:`EmulatedController` that also obeys ``pause``, ``resume`` and ``stop``."""
+    """An :class:`EmulatedController` that also obeys ``pause``, ``resume`` and ``stop``.
+
+    Its stopping behaviour is its own *true* stop data (:attr:`true_stop`): the arm's
+    ``emulated_stop`` table of the cell file if it has one, else what the arm declares
+    (``stop``), else a ramp-only stop over ``timing.accel_time_s`` with no latency.  Setting the
+    true data apart from the declared data is how a cell that declares less than its controller
+    does is shown to fail.
+    """
 
     def __init__(
         self,
@@ -55,6 +67,7 @@ class InterruptibleController(EmulatedController):
         queue_limit: int = MOTION_QUEUE_LIMIT,
         kinematics: ArmKinematics | None = None,
         deviation: PathDeviation | None = None,
+        true_stop: StopData | None = None,
     ) -> None:
         super().__init__(
             arm,
@@ -64,16 +77,52 @@ class InterruptibleController(EmulatedController):
             kinematics=kinematics,
             deviation=deviation,
         )
-        self._paused_at_k: int | None = None
+        self.joint_speed_limit: FloatArray | None = (
+            None
+            if self.description.max_joint_speed is None
+            else np.asarray(self.description.max_joint_speed, dtype=np.float64)
+        )
+        """Joint speed limits (rad/s), the bound of a joint move's speed fraction."""
+        self.true_stop: StopData = (
+            true_stop or arm.emulated_stop or arm.stop or self._default_stop(arm, timing)
+        )
+        """How this emulated controller really stops (s; m or rad of path)."""
+        self._brake_at_k: int | None = None
+        """A requested pause: the last instant before braking starts (hold latency)."""
+        self._held = False
+        """The pause is in effect: braking, or at rest, with the queue held."""
+        self._frozen_at_k: int | None = None
+        """Held while not moving along a path (before the motion starts, gripper, dwell, idle):
+        the instant the hold began; the command's timing shifts by the hold on resume."""
+        self._braking: tuple[_Execution, FloatArray] | None = None
+        """Held while moving: the interrupted execution and the fractional index into its
+        samples of each braking sample (the braking execution is :attr:`_current`)."""
         self._stopped: dict[str, bool] = {}
         """Ids of commands ended by ``stop`` -> the gripper state to restore when they end."""
+
+    def _default_stop(self, arm: ArmConfig, timing: TimingConfig) -> StopData:
+        linear = arm.path_model == "linear"
+        limit = self.description.max_joint_speed
+        full = (
+            timing.max_speed_mm_s
+            if linear or limit is None
+            else float(np.linalg.norm(np.asarray(limit))) / DEG
+        )
+        return ramp_only(0.0, timing.accel_time_s, linear or limit is None, full)
 
     # --- state ------------------------------------------------------------------------------
 
     @property
     def paused(self) -> bool:
-        """True between :meth:`pause` and :meth:`resume`."""
-        return self._paused_at_k is not None
+        """True between :meth:`pause` and :meth:`resume` (braking included)."""
+        return self._held or self._brake_at_k is not None
+
+    @property
+    def braking(self) -> bool:
+        """True while a paused arm is still decelerating along its path."""
+        if self._braking is None or self._current is None:
+            return False
+        return self.k < self._current.k_last
 
     @property
     def outstanding(self) -> int:
@@ -89,49 +138,78 @@ class InterruptibleController(EmulatedController):
     # --- requests ---------------------------------------------------------------------------
 
     def pause(self) -> None:
-        """Hold the arm and its queue from the next sampling instant on (idempotent)."""
-        if self._paused_at_k is None:
-            self._paused_at_k = self.k
+        """Hold the arm and its queue (idempotent).  The arm goes on for the true hold latency,
+        then brakes along its path per the true stop data and rests there; the command in
+        execution and the queue wait; commands keep arriving."""
+        if self.paused:
+            return
+        latency = math.ceil(self.true_stop.hold_latency_s / self.dt - 1e-9)
+        self._brake_at_k = self.k + max(latency, 0)
 
     def resume(self) -> None:
-        """Continue after :meth:`pause`: the held command goes on where it was (idempotent)."""
-        if self._paused_at_k is None:
+        """Continue after :meth:`pause` (idempotent): a held motion re-accelerates at the rated
+        rate along the rest of the same path, then follows its own profile to the end; a hold
+        that had not yet taken effect is simply withdrawn."""
+        if self._brake_at_k is not None:
+            self._brake_at_k = None
             return
-        shift = self.k - self._paused_at_k
-        self._paused_at_k = None
-        ex = self._current
-        if ex is not None:
-            dt_shift = shift * self.dt
-            ex.k_first += shift
-            ex.k_last += shift
-            ex.t_start += dt_shift
-            ex.t_end += dt_shift
+        if not self._held:
+            return
+        self._held = False
+        if self._braking is not None:
+            orig, xs = self._braking
+            self._braking = None
+            self._current = self._reaccelerate(orig, xs)
+        elif self._frozen_at_k is not None:
+            shift = self.k - self._frozen_at_k
+            self._frozen_at_k = None
+            ex = self._current
+            if ex is not None:
+                dt_shift = shift * self.dt
+                ex.k_first += shift
+                ex.k_last += shift
+                ex.t_start += dt_shift
+                ex.t_end += dt_shift
         self._free_at = max(self._free_at, self.t)
 
     def stop(self) -> list[Failed]:
         """Discard every queued and arriving command and bring the arm to rest.
 
         Returns the :class:`Failed` events of the discarded commands (at the last sampling
-        instant); the executing command, if any, decelerates and is reported ``Failed`` by
-        :meth:`step` once the arm is at rest.  A paused arm is already at rest: it stops in
-        place and is no longer paused.
+        instant); the executing command, if any, decelerates along its path per the true stop
+        data and is reported ``Failed`` by :meth:`step` once the arm is at rest.  A paused arm
+        that is already at rest stops in place; one still braking comes to rest on its braking
+        path.  Either way it is no longer paused.
         """
         t = max(self.t, 0.0)
         failed = [Failed(self.name, cmd.id, t, STOPPED_REASON) for _, cmd in self._queue]
         failed += [Failed(self.name, cmd.id, t, STOPPED_REASON) for _, _, cmd in self._inbox]
         self._queue.clear()
         self._inbox.clear()
-        in_place = self._paused_at_k is not None
-        self._paused_at_k = None
+        self._brake_at_k = None
+        in_place = self._frozen_at_k is not None
+        already_braking = self._braking is not None
+        self._held = False
+        self._frozen_at_k = None
+        self._braking = None
         ex = self._current
         if ex is None or ex.cmd.id in self._stopped:
             self._free_at = max(self._free_at, self.t)
             return failed
         self._stopped[ex.cmd.id] = self.gripper_closed
-        samples = self._ramp(ex, in_place)
+        if already_braking:
+            return failed  # the braking execution is the way to rest
+        samples = np.zeros((0, len(self.q))) if in_place else self._brake(ex)[0]
+        self._current = self._continue(ex, samples)
+        return failed
+
+    # --- braking and re-acceleration ----------------------------------------------------------
+
+    def _continue(self, ex: _Execution, samples: FloatArray) -> _Execution:
+        """``ex``'s command going on with ``samples`` from the next instant."""
         k0 = self.k
         k_last = k0 + len(samples)
-        self._current = _Execution(
+        return _Execution(
             cmd=ex.cmd,
             t_start=ex.t_start,
             t_end=(k_last + 1) * self.dt,
@@ -141,46 +219,156 @@ class InterruptibleController(EmulatedController):
             q_end=samples[-1] if len(samples) else self.q,
             k_last=k_last,
         )
-        return failed
 
-    def _ramp(self, ex: _Execution, in_place: bool) -> FloatArray:
-        """Samples (rad, shape (n, nq)) from the last instant to rest along ``ex``'s path.
+    def _index(self, ex: _Execution) -> int | None:
+        """Index into ``ex.samples`` of the last instant, or None if ``ex`` is not moving
+        along a path now (a gripper, a dwell, the time before the motion starts, its end)."""
+        j = self.k - ex.k_first
+        if isinstance(ex.cmd, Gripper) or len(ex.samples) == 0 or j < 0:
+            return None
+        return min(j, len(ex.samples) - 1)
 
-        The path is re-timed with ``tau(s) = s - s**2 / (2 T)`` over ``T`` =
-        ``timing.accel_time_s``: its speed falls linearly from what it was to zero, so at full
-        speed the arm decelerates at the rated rate and never faster.
+    def _path_length(self, samples: FloatArray) -> FloatArray:
+        """Cumulative path length at each sample (m of tool path on a ``linear`` arm, rad of
+        joint-space path on a ``joint`` one), the measure the stop data's distances use."""
+        if len(samples) < 2:
+            return np.zeros(len(samples))
+        if self.true_stop.distance_unit == "mm":
+            pts = np.array([self.kin.fk(q)[:3, 3] for q in samples])
+        else:
+            pts = samples
+        steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        return np.concatenate(([0.0], np.cumsum(steps)))
+
+    def speed_fraction(self, samples: FloatArray, cum: FloatArray, j: int) -> tuple[float, float]:
+        """(path speed, fraction of the arm's speed bound) at sample ``j``: tool speed (m/s)
+        against ``timing.max_speed_mm_s`` on a ``linear`` arm, joint-space speed (rad/s)
+        against the joint speed limits (the fastest joint's share) on a ``joint`` one."""
+        if len(samples) < 2:
+            return 0.0, 0.0
+        a, b = (j - 1, j) if j > 0 else (0, 1)
+        v = float(cum[b] - cum[a]) / self.dt
+        if self.true_stop.distance_unit == "mm":
+            return v, v / (self.timing.max_speed_mm_s * MM)
+        if self.joint_speed_limit is None:
+            return v, 1.0
+        dq = np.abs(samples[b] - samples[a]) / self.dt
+        return v, float(np.max(dq / self.joint_speed_limit))
+
+    def _brake(self, ex: _Execution) -> tuple[FloatArray, FloatArray]:
+        """Braking samples (rad, (n, nq)) from the last instant to rest along ``ex``'s path
+        per the true stop data, and their fractional indices into ``ex.samples``.
+
+        From path speed ``v`` (fraction ``f``) the arm stops in ``T = stop_time(f)`` covering
+        ``D = distance(f)`` of path: its speed falls as ``v (1 - t/T)^p`` with
+        ``p = v T / D - 1`` (``p = 1``, a linear ramp, when ``D = v T / 2``), so time and
+        distance are both the true ones; a path that ends sooner ends the braking there.
         """
         nq = len(self.q)
-        j0 = self.k - ex.k_first
-        if in_place or isinstance(ex.cmd, Gripper) or len(ex.samples) == 0 or j0 < 0:
-            return np.zeros((0, nq))
-        path = ex.samples[min(j0, len(ex.samples) - 1) :]
-        T = self.timing.accel_time_s
+        j0 = self._index(ex)
+        if j0 is None:
+            return np.zeros((0, nq)), np.zeros(0)
+        cum = self._path_length(ex.samples)
+        v, frac = self.speed_fraction(ex.samples, cum, j0)
+        T = self.true_stop.time(frac)
+        D = self.true_stop.distance(frac)
+        if v <= 0.0 or T <= 0.0 or D <= 0.0:
+            return self._along(ex.samples, np.array([float(j0)]))
         n = max(1, math.ceil(T / self.dt - 1e-9))
-        s = np.arange(1, n + 1, dtype=np.float64) * self.dt
-        tau = np.minimum(s, T)
-        x = (tau - tau**2 / (2.0 * T)) / self.dt  # fractional index into ``path``
+        p = max(0.0, v * T / D - 1.0)
+        t = np.minimum(np.arange(1, n + 1, dtype=np.float64) * self.dt, T)
+        travelled = v * T / (p + 1.0) * (1.0 - (1.0 - t / T) ** (p + 1.0))
+        x = np.interp(cum[j0] + travelled, cum, np.arange(len(cum), dtype=np.float64))
+        return self._along(ex.samples, x)
+
+    def _reaccelerate(self, orig: _Execution, xs: FloatArray) -> _Execution:
+        """The rest of ``orig`` from where braking left it: the path speed rises at the rated
+        acceleration (full speed in ``timing.accel_time_s``) until it meets the speed of
+        ``orig``'s own profile at that point of the path, then follows that profile to the
+        end (its deceleration included)."""
+        br = self._current
+        assert br is not None
+        cum = self._path_length(orig.samples)
+        grid = np.arange(len(cum), dtype=np.float64)
+        j = min(max(self.k - br.k_first, 0), len(xs) - 1) if len(xs) else 0
+        x0 = float(xs[j]) if len(xs) else float(min(max(self.k - orig.k_first, 0), len(cum) - 1))
+        s = float(np.interp(x0, grid, cum))
+        v = 0.0
+        if len(xs) and j > 0 and self.k < br.k_last:
+            v = float(np.interp(xs[j], grid, cum) - np.interp(xs[j - 1], grid, cum)) / self.dt
+        end = float(cum[-1])
+        v_orig = np.diff(cum) / self.dt
+        if self.true_stop.distance_unit == "mm":
+            v_full = self.timing.max_speed_mm_s * MM
+        else:
+            v_full = float(v_orig.max()) if len(v_orig) else 0.0
+        accel = v_full / self.timing.accel_time_s
+        travelled: list[float] = []
+        while s < end - 1e-12 and len(v_orig):
+            here = float(np.interp(s, cum[:-1], v_orig))
+            v = min(v + accel * self.dt, max(here, accel * self.dt))
+            s = min(s + v * self.dt, end)
+            travelled.append(s)
+        x = np.interp(np.asarray(travelled, dtype=np.float64), cum, grid)
+        samples, _ = self._along(orig.samples, x)
+        ex = self._continue(orig, samples)
+        ex.q_end = orig.q_end
+        return ex
+
+    @staticmethod
+    def _along(path: FloatArray, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """``path`` (n, nq) interpolated at fractional indices ``x`` (clipped to its end; the
+        indices past the end are dropped but one)."""
         last = len(path) - 1
         x = np.minimum(x, last)
-        if last > 0:
-            n_used = int(np.searchsorted(x, last, side="left")) + 1
-            x = x[: min(n, n_used)]
+        if last > 0 and len(x) and x[-1] >= last:
+            x = x[: int(np.searchsorted(x, last, side="left")) + 1]
         lo = np.floor(x).astype(int)
         hi = np.minimum(lo + 1, last)
         w = (x - lo)[:, None]
         out: FloatArray = (1.0 - w) * path[lo] + w * path[hi]
-        return out
+        return out, x
+
+    def _engage_hold(self) -> None:
+        """The hold latency has passed: brake (if moving along a path) or freeze."""
+        self._brake_at_k = None
+        self._held = True
+        ex = self._current
+        if ex is not None and self._index(ex) is not None and ex.cmd.id not in self._stopped:
+            samples, xs = self._brake(ex)
+            self._braking = (ex, xs)
+            self._current = self._continue(ex, samples)
+        else:
+            self._frozen_at_k = self.k
 
     # --- the control cycle ------------------------------------------------------------------
 
     def step(self, k: int) -> list[ControllerEvent]:
-        """As :meth:`EmulatedController.step`, but nothing moves while paused, and a command
-        ended by :meth:`stop` is reported :class:`Failed` instead of :class:`Done`."""
-        if self._paused_at_k is not None:
-            if k <= self.k:
-                raise ValueError(f"sampling instant {k} is not after the last one ({self.k})")
-            self.k = k
+        """As :meth:`EmulatedController.step`, but a held arm only brakes to rest (its command
+        and queue wait), and a command ended by :meth:`stop` is reported :class:`Failed`
+        instead of :class:`Done`."""
+        if k <= self.k:
+            raise ValueError(f"sampling instant {k} is not after the last one ({self.k})")
+        if self._brake_at_k is not None and k > self._brake_at_k:
+            late = self._brake_at_k > self.k
+            events = self._step_plain(self._brake_at_k) if late else []
+            self._engage_hold()
+            self._hold_step(k)
+            return events
+        if self._held:
+            self._hold_step(k)
             return []
+        return self._step_plain(k)
+
+    def _hold_step(self, k: int) -> None:
+        self.k = k
+        br = self._current
+        if self._braking is not None and br is not None and len(br.samples):
+            j = k - br.k_first
+            if j >= 0:
+                self.q = br.samples[min(j, len(br.samples) - 1)]
+
+    def _step_plain(self, k: int) -> list[ControllerEvent]:
         events = super().step(k)
         if not self._stopped:
             return events

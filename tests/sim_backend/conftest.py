@@ -81,5 +81,8 @@ def cell_variant(**arm_overrides: dict[str, Any]) -> CellConfig:
     """The paper cell with per-arm field overrides, e.g. ``arm1={"path_model": "joint"}``."""
     data = paper_cell_data()
     for arm in data["arms"]:
-        arm.update(arm_overrides.get(arm["name"], {}))
+        over = arm_overrides.get(arm["name"], {})
+        if over.get("path_model") == "joint" and "stop" not in over:
+            arm.pop("stop", None)  # its distances are tool-path mm, not joint-path degrees
+        arm.update(over)
     return parse_cell(data, "paper-variant")

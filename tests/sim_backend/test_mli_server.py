@@ -339,6 +339,9 @@ async def test_pause_holds_the_motion_and_resume_finishes_it(sim: SimServer) -> 
     t2 = sim.sim_time
     assert (await peer.call("pause"))["code"] == "OK"
     t3 = sim.sim_time
+    # the paper arm brakes after its 0.1 s hold latency, to rest within its 1 s stop time
+    while sim.sim_time < t3 + 1.2:
+        await asyncio.sleep(0.01 / SPEED)
     q1 = (await peer.call("getFeedbackPosJoint"))["pos"]
     await asyncio.sleep(1.0 / SPEED)
     q2 = (await peer.call("getFeedbackPosJoint"))["pos"]
@@ -347,12 +350,13 @@ async def test_pause_holds_the_motion_and_resume_finishes_it(sim: SimServer) -> 
     t4 = sim.sim_time
     assert (await peer.call("resume"))["code"] == "OK"
     t5 = sim.sim_time
-    assert t4 - t3 >= 0.9
+    assert t4 - t3 >= 2.1
     done = await peer.ended(rid)
     assert done["op"] == "reportDone"
-    # as long as without the pause (4.16 s), plus the pause; each request was taken in
-    # somewhere between the sim times read before sending it and after its reply
-    assert t0 + 4.16 + (t4 - t3) - 0.02 <= done["t"] <= t1 + 4.16 + (t5 - t2) + 0.02
+    # as long as without the pause (4.16 s), plus the time held at rest, plus what braking
+    # and re-accelerating cost (each under 1 s: both ramps cover half what full speed would)
+    held = t4 - t3
+    assert t0 + 4.16 + held - 1.1 - 0.02 <= done["t"] <= t1 + 4.16 + (t5 - t2) + 1.0 + 0.02
     await peer.close()
 
 
@@ -529,28 +533,35 @@ def test_stop_decelerates_at_most_at_the_rated_rate(
     assert 0.9 <= len(moving) * sim.dt <= 1.01  # about 1 s from 100 mm/s to rest
 
 
-def test_pause_resume_shifts_the_motion_by_the_pause(
+def test_pause_brakes_then_resume_finishes_the_same_motion(
     paper_cell: CellConfig, q_table3: dict[str, FloatArray]
 ) -> None:
-    def run(pause: bool) -> tuple[float, FloatArray]:
+    """Paused at full speed, the arm goes on for the hold latency, brakes to rest on its path,
+    stays there; resumed, it ends where the plain run ends, later by the time held and the
+    cost of the ramps."""
+
+    def run(pause: bool) -> tuple[float, FloatArray, RealtimeSim]:
         sim = RealtimeSim(paper_cell, q_table3)
         sim.send("arm1", PtpMove("m", X_WT=table3_pose("arm1", "C12")), 0.0)
         sim.advance(1.5)
         if pause:
             ctrl = sim.arm_controllers["arm1"]
             ctrl.pause()
+            sim.advance(3.0)
             q = sim.q("arm1")
-            sim.advance(2.5)
-            assert np.array_equal(sim.q("arm1"), q) and ctrl.paused
+            sim.advance(3.5)
+            assert np.array_equal(sim.q("arm1"), q) and ctrl.paused and not ctrl.braking
             ctrl.resume()
-        done = [e for e in sim.advance(8.0) if isinstance(e, Done)]
+        done = [e for e in sim.advance(12.0) if isinstance(e, Done)]
         assert len(done) == 1
-        return done[0].t, sim.q("arm1")
+        return done[0].t, sim.q("arm1"), sim
 
-    t_plain, q_plain = run(False)
-    t_paused, q_paused = run(True)
-    assert t_paused == pytest.approx(t_plain + 1.0, abs=1e-9)
+    t_plain, q_plain, _ = run(False)
+    t_paused, q_paused, _ = run(True)
     assert np.allclose(q_paused, q_plain, atol=1e-12)
+    # braking (1.6 -> 2.6 s, after the 0.1 s latency) covers 50 mm, half of full speed's 1 s:
+    # 0.5 s lost; held at rest 2.6 -> 3.5 s: 0.9 s; re-accelerating over 1 s: 0.5 s lost
+    assert t_paused == pytest.approx(t_plain + 1.9, abs=0.02)
 
 
 def test_stop_while_paused_stops_in_place(
@@ -561,10 +572,10 @@ def test_stop_while_paused_stops_in_place(
     sim.advance(2.0)
     ctrl = sim.arm_controllers["arm1"]
     ctrl.pause()
-    sim.advance(2.5)
+    sim.advance(3.5)  # the hold latency (0.1 s) and the brake (1 s) have passed: at rest
     q = sim.q("arm1")
     assert ctrl.stop() == []
-    events = sim.advance(2.6)
+    events = sim.advance(3.6)
     assert [
         (type(e).__name__, getattr(e, "reason", "")) for e in events if not isinstance(e, Feedback)
     ] == [("Failed", "stopped")]
