@@ -89,8 +89,20 @@ class InterruptibleController(EmulatedController):
         """How this emulated controller really stops (s; m or rad of path)."""
         self._brake_at_k: int | None = None
         """A requested pause: the last instant before braking starts (hold latency)."""
-        self._held = False
-        """The pause is in effect: braking, or at rest, with the queue held."""
+        self._reasons: set[str] = set()
+        """Why the arm is held (braking, or at rest, with the queue held): ``pause`` (a
+        request, after the latency), ``authority`` (about to pass its movement authority),
+        ``expired`` (its authority expired unrenewed; latched until :meth:`resume`)."""
+        self._authority: dict[str, tuple[float, float]] = {}
+        """Command id -> (limit as a path fraction, expiry in s of controller time)."""
+        self._cum: tuple[int, FloatArray] | None = None
+        """(id of an execution's samples, their cumulative path length): a cache."""
+        self._path_total: dict[str, float] = {}
+        """Command id -> the length of its whole path (m or rad), from its first execution."""
+        self._offset: dict[int, float] = {}
+        """id of a re-accelerated execution's samples -> path length before its first one."""
+        self.max_overrun = 0.0
+        """Largest distance (m or rad of path) the arm was ever seen past its authority."""
         self._frozen_at_k: int | None = None
         """Held while not moving along a path (before the motion starts, gripper, dwell, idle):
         the instant the hold began; the command's timing shifts by the hold on resume."""
@@ -113,9 +125,19 @@ class InterruptibleController(EmulatedController):
     # --- state ------------------------------------------------------------------------------
 
     @property
+    def _held(self) -> bool:
+        return bool(self._reasons)
+
+    @property
     def paused(self) -> bool:
-        """True between :meth:`pause` and :meth:`resume` (braking included)."""
+        """True between :meth:`pause` and :meth:`resume` (braking included), and while held
+        by its movement authority."""
         return self._held or self._brake_at_k is not None
+
+    @property
+    def hold_reasons(self) -> frozenset[str]:
+        """Why the arm is held now (empty: it is not)."""
+        return frozenset(self._reasons)
 
     @property
     def braking(self) -> bool:
@@ -141,21 +163,44 @@ class InterruptibleController(EmulatedController):
         """Hold the arm and its queue (idempotent).  The arm goes on for the true hold latency,
         then brakes along its path per the true stop data and rests there; the command in
         execution and the queue wait; commands keep arriving."""
-        if self.paused:
+        if self._brake_at_k is not None or "pause" in self._reasons:
             return
         latency = math.ceil(self.true_stop.hold_latency_s / self.dt - 1e-9)
         self._brake_at_k = self.k + max(latency, 0)
 
     def resume(self) -> None:
-        """Continue after :meth:`pause` (idempotent): a held motion re-accelerates at the rated
-        rate along the rest of the same path, then follows its own profile to the end; a hold
-        that had not yet taken effect is simply withdrawn."""
-        if self._brake_at_k is not None:
-            self._brake_at_k = None
+        """Continue after :meth:`pause` (idempotent), and after an authority expired: a held
+        motion re-accelerates at the rated rate along the rest of the same path, then follows
+        its own profile to the end; a hold that had not yet taken effect is withdrawn.  An arm
+        still at its authority limit stays held until the authority is extended."""
+        self._brake_at_k = None
+        self._drop("pause")
+        self._drop("expired")
+
+    def authorize(self, cmd_id: str, limit: float, expires: float) -> None:
+        """Movement authority for command ``cmd_id``: the arm may not pass ``limit`` (path
+        fraction 0..1 of that command, measured as the arm's stop data measures paths) and is
+        held, latched, once ``expires`` (s, this controller's time) passes unrenewed.  A new
+        authority for the same command replaces the old one (extension, renewal)."""
+        self._authority[cmd_id] = (min(max(limit, 0.0), 1.0), expires)
+        ex = self._current
+        if "authority" in self._reasons and ex is not None:
+            base = self._braking[0] if self._braking is not None else ex
+            if base.cmd.id == cmd_id and self._room(base, self._rest_index()) > 0.0:
+                self._drop("authority")
+
+    def _add(self, reason: str) -> None:
+        was = self._held
+        self._reasons.add(reason)
+        if not was:
+            self._engage_hold()
+
+    def _drop(self, reason: str) -> None:
+        if reason not in self._reasons:
             return
-        if not self._held:
+        self._reasons.discard(reason)
+        if self._reasons:
             return
-        self._held = False
         if self._braking is not None:
             orig, xs = self._braking
             self._braking = None
@@ -189,7 +234,7 @@ class InterruptibleController(EmulatedController):
         self._brake_at_k = None
         in_place = self._frozen_at_k is not None
         already_braking = self._braking is not None
-        self._held = False
+        self._reasons.clear()
         self._frozen_at_k = None
         self._braking = None
         ex = self._current
@@ -255,7 +300,7 @@ class InterruptibleController(EmulatedController):
         dq = np.abs(samples[b] - samples[a]) / self.dt
         return v, float(np.max(dq / self.joint_speed_limit))
 
-    def _brake(self, ex: _Execution) -> tuple[FloatArray, FloatArray]:
+    def _brake(self, ex: _Execution, j0: int | None = None) -> tuple[FloatArray, FloatArray]:
         """Braking samples (rad, (n, nq)) from the last instant to rest along ``ex``'s path
         per the true stop data, and their fractional indices into ``ex.samples``.
 
@@ -265,10 +310,11 @@ class InterruptibleController(EmulatedController):
         distance are both the true ones; a path that ends sooner ends the braking there.
         """
         nq = len(self.q)
-        j0 = self._index(ex)
+        if j0 is None:
+            j0 = self._index(ex)
         if j0 is None:
             return np.zeros((0, nq)), np.zeros(0)
-        cum = self._path_length(ex.samples)
+        cum = self._cumulative(ex)
         v, frac = self.speed_fraction(ex.samples, cum, j0)
         T = self.true_stop.time(frac)
         D = self.true_stop.distance(frac)
@@ -288,7 +334,7 @@ class InterruptibleController(EmulatedController):
         end (its deceleration included)."""
         br = self._current
         assert br is not None
-        cum = self._path_length(orig.samples)
+        cum = self._cumulative(orig)
         grid = np.arange(len(cum), dtype=np.float64)
         j = min(max(self.k - br.k_first, 0), len(xs) - 1) if len(xs) else 0
         x0 = float(xs[j]) if len(xs) else float(min(max(self.k - orig.k_first, 0), len(cum) - 1))
@@ -313,6 +359,9 @@ class InterruptibleController(EmulatedController):
         samples, _ = self._along(orig.samples, x)
         ex = self._continue(orig, samples)
         ex.q_end = orig.q_end
+        self._offset[id(ex.samples)] = self._offset.get(id(orig.samples), 0.0) + float(
+            np.interp(x0, grid, cum)
+        )
         return ex
 
     @staticmethod
@@ -331,8 +380,6 @@ class InterruptibleController(EmulatedController):
 
     def _engage_hold(self) -> None:
         """The hold latency has passed: brake (if moving along a path) or freeze."""
-        self._brake_at_k = None
-        self._held = True
         ex = self._current
         if ex is not None and self._index(ex) is not None and ex.cmd.id not in self._stopped:
             samples, xs = self._brake(ex)
@@ -345,31 +392,132 @@ class InterruptibleController(EmulatedController):
 
     def step(self, k: int) -> list[ControllerEvent]:
         """As :meth:`EmulatedController.step`, but a held arm only brakes to rest (its command
-        and queue wait), and a command ended by :meth:`stop` is reported :class:`Failed`
-        instead of :class:`Done`."""
+        and queue wait), a movement authority is never passed, and a command ended by
+        :meth:`stop` is reported :class:`Failed` instead of :class:`Done`."""
         if k <= self.k:
             raise ValueError(f"sampling instant {k} is not after the last one ({self.k})")
+        events: list[ControllerEvent] = []
         if self._brake_at_k is not None and k > self._brake_at_k:
-            late = self._brake_at_k > self.k
-            events = self._step_plain(self._brake_at_k) if late else []
-            self._engage_hold()
-            self._hold_step(k)
-            return events
+            if self._brake_at_k > self.k:
+                events = self._step_plain(self._brake_at_k)
+            self._brake_at_k = None
+            self._add("pause")
+        if not self._held:
+            self._check_authority()
         if self._held:
             self._hold_step(k)
-            return []
-        return self._step_plain(k)
+            return events
+        return events + self._step_plain(k)
+
+    # --- movement authority -----------------------------------------------------------------
+
+    def _cumulative(self, ex: _Execution) -> FloatArray:
+        """Cumulative path length along ``ex.samples`` (from its first sample)."""
+        key = id(ex.samples)
+        if self._cum is None or self._cum[0] != key:
+            self._cum = (key, self._path_length(ex.samples))
+            if key not in self._offset:
+                self._path_total.setdefault(ex.cmd.id, float(self._cum[1][-1]))
+        return self._cum[1]
+
+    def _room(self, ex: _Execution, j: float) -> float:
+        """Path (m or rad) between fractional sample ``j`` of ``ex`` and its authority limit
+        (inf without one)."""
+        auth = self._authority.get(ex.cmd.id)
+        if auth is None or auth[0] >= 1.0 or len(ex.samples) < 2:
+            return math.inf
+        cum = self._cumulative(ex)
+        here = float(np.interp(j, np.arange(len(cum), dtype=np.float64), cum))
+        total = self._path_total.get(ex.cmd.id, float(cum[-1]))
+        return auth[0] * total - (self._offset.get(id(ex.samples), 0.0) + here)
+
+    def _rest_index(self) -> float:
+        """Fractional sample index of the interrupted motion where the arm is now."""
+        if self._braking is not None and self._current is not None:
+            _, xs = self._braking
+            br = self._current
+            j = min(max(self.k - br.k_first, 0), len(xs) - 1) if len(xs) else 0
+            return float(xs[j]) if len(xs) else 0.0
+        ex = self._current
+        at = None if ex is None else self._index(ex)
+        return 0.0 if at is None else float(at)
+
+    def _check_authority(self) -> None:
+        """Before the next instant: brake now if braking one instant later could pass the
+        authority limit (true stop data, no latency: the controller's own check); hold,
+        latched, once the authority has expired."""
+        ex = self._current
+        if ex is None or isinstance(ex.cmd, Gripper) or ex.cmd.id in self._stopped:
+            return
+        auth = self._authority.get(ex.cmd.id)
+        if auth is None:
+            return
+        if self.t >= auth[1]:
+            self._add("expired")
+            return
+        j = self._index(ex)
+        if auth[0] >= 1.0 or j is None or len(ex.samples) < 2:
+            return
+        nxt = min(j + 1, len(ex.samples) - 1)
+        cum = self._cumulative(ex)
+        _, frac = self.speed_fraction(ex.samples, cum, nxt)
+        if self._room(ex, nxt) <= self.true_stop.distance(frac) + 1e-12:
+            self._add("authority")
+
+    def authority_overrun(self) -> float:
+        """How far (m or rad of path) the arm is past its authority limit now (<= 0: not)."""
+        ex = self._braking[0] if self._braking is not None else self._current
+        if ex is None:
+            return -math.inf
+        return -self._room(ex, self._rest_index())
+
+    def stop_region(self) -> FloatArray:
+        """Joint samples (rad, (n, nq)) of the path this arm would cover if a hold were issued
+        now and took the true hold latency (or of the hold already under way), by its own plan
+        and true stop data: where the ground truth checks it may still go."""
+        ex = self._current
+        if ex is None:
+            return self.q[None, :].copy()
+        if self._held:
+            if self._braking is None:
+                return self.q[None, :].copy()
+            j = max(self.k - ex.k_first, 0)
+            return ex.samples[min(j, len(ex.samples) - 1) :] if len(ex.samples) else self.q[None]
+        j0 = self._index(ex)
+        if j0 is None:
+            return self.q[None, :].copy()
+        if self._brake_at_k is not None:
+            lat = max(self._brake_at_k - self.k, 0)
+        else:
+            lat = max(math.ceil(self.true_stop.hold_latency_s / self.dt - 1e-9), 0)
+        jb = min(j0 + lat, len(ex.samples) - 1)
+        braking, _ = self._brake(ex, jb)
+        return np.concatenate((ex.samples[j0 : jb + 1], braking))
 
     def _hold_step(self, k: int) -> None:
+        """Instant ``k`` of a held arm: along its braking samples (if braking), else still."""
         self.k = k
         br = self._current
         if self._braking is not None and br is not None and len(br.samples):
             j = k - br.k_first
             if j >= 0:
                 self.q = br.samples[min(j, len(br.samples) - 1)]
+            self.max_overrun = max(self.max_overrun, self.authority_overrun())
+        if "expired" not in self._reasons:
+            ex = self._braking[0] if self._braking is not None else self._current
+            auth = None if ex is None else self._authority.get(ex.cmd.id)
+            if auth is not None and self.t >= auth[1]:
+                self._reasons.add("expired")
 
     def _step_plain(self, k: int) -> list[ControllerEvent]:
         events = super().step(k)
+        if self._current is not None and self._current.cmd.id in self._authority:
+            self.max_overrun = max(self.max_overrun, self.authority_overrun())
+        for ev in events:
+            if isinstance(ev, Done | Failed):
+                self._authority.pop(ev.cmd_id, None)
+                self._path_total.pop(ev.cmd_id, None)
+                self._offset.clear()
         if not self._stopped:
             return events
         out: list[ControllerEvent] = []

@@ -28,7 +28,7 @@ from cospace.robots.cell import CellConfig, CellFileError, load_cell
 from cospace.server.cli.args import PAPER_CELL, cell_argument
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
 from cospace.server.cli.serve_cmd import run_loop
-from cospace.server.core.methods import METHOD_NAMES
+from cospace.server.core.methods import DAEMON_METHOD_NAMES
 from cospace.server.daemon.logs import setup_logging
 from cospace.server.daemon.service import PlannerDaemon
 
@@ -230,7 +230,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "demo", help="simulator + daemon + two clients on loopback, Table 3 x2"
     )
     p.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
-    p.add_argument("--method", choices=METHOD_NAMES, default="allocation")
+    p.add_argument("--method", choices=DAEMON_METHOD_NAMES, default="allocation")
     p.add_argument(
         "--speed", type=float, default=5.0, help="simulator speed, x real time (default 5)"
     )

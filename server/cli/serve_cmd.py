@@ -11,7 +11,7 @@ import sys
 from cospace.robots.cell import CellFileError, load_cell
 from cospace.server.cli.args import cell_argument
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
-from cospace.server.core.methods import METHOD_NAMES
+from cospace.server.core.methods import DAEMON_METHOD_NAMES
 from cospace.server.daemon.journal import JournalError
 from cospace.server.daemon.logs import setup_logging
 from cospace.server.daemon.service import ConfigurationError, PlannerDaemon, parse_endpoint
@@ -81,7 +81,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     """Add ``serve``."""
     p = subparsers.add_parser("serve", help="run the planner daemon for a cell")
     p.add_argument("--cell", type=cell_argument, required=True, metavar="FILE")
-    p.add_argument("--method", choices=METHOD_NAMES, default=None, help="default: the cell's")
+    p.add_argument(
+        "--method", choices=DAEMON_METHOD_NAMES, default=None, help="default: the cell's"
+    )
     p.add_argument("--host", default=None, help="listen address (default: the cell's, loopback)")
     p.add_argument("--port", type=int, default=None, help="listen port (default: the cell's)")
     p.add_argument(

@@ -6,6 +6,9 @@ lockstep harness) carries out in order:
 
 - :class:`Release`: send ``command`` to ``arm``'s controller now.
 - :class:`Notify`: tell ``arm``'s application (and observers) about ``event``.
+- :class:`Authorize`: give ``arm``'s controller a movement authority (``guarded`` method).
+- :class:`Hold` / :class:`Resume`: hold ``arm``'s motion (the planner's own channel, beside
+  the controller's authority) / let it go on.
 
 Events are frozen and carry only plain data (SI units).
 """
@@ -100,8 +103,33 @@ class Fault:
     active: bool = True
 
 
+@dataclass(frozen=True)
+class Held:
+    """The planner holds this arm's motion for command ``cmd_id``: ``reason``."""
+
+    cmd_id: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class Resumed:
+    """The planner let this arm's motion for command ``cmd_id`` go on."""
+
+    cmd_id: str
+
+
 PlannerEvent = (
-    Accepted | Rejected | Waiting | Started | Done | Failed | TaskDone | StateChanged | Fault
+    Accepted
+    | Rejected
+    | Waiting
+    | Started
+    | Done
+    | Failed
+    | TaskDone
+    | StateChanged
+    | Fault
+    | Held
+    | Resumed
 )
 
 
@@ -122,4 +150,35 @@ class Notify:
     event: PlannerEvent
 
 
-Action = Release | Notify
+@dataclass(frozen=True)
+class Authorize:
+    """A movement authority for ``arm``'s controller command ``cmd_id``: the arm may not pass
+    ``limit`` along that command's path (fraction 0..1, measured as the arm's path model
+    measures it: tool distance for ``linear``, joint-space distance for ``joint``), whose
+    configuration is ``q_limit`` (rad); unrenewed, it expires at ``expires`` (s, planner
+    time) and the controller then holds the arm until resumed.  ``limit = 1`` is the whole
+    motion."""
+
+    arm: str
+    cmd_id: str
+    limit: float
+    q_limit: tuple[float, ...]
+    expires: float
+
+
+@dataclass(frozen=True)
+class Hold:
+    """Hold ``arm``'s motion now (decelerate on its path and wait): ``why``."""
+
+    arm: str
+    why: str
+
+
+@dataclass(frozen=True)
+class Resume:
+    """Let ``arm``'s held motion go on."""
+
+    arm: str
+
+
+Action = Release | Notify | Authorize | Hold | Resume

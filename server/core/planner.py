@@ -422,6 +422,7 @@ class Planner:
             self.stats.faults += 1
             out.append(Notify(rec.name, Fault("stale_feedback", why)))
         out.extend(self._dispatch(now))
+        self.method.on_tick(now, out)
         return out
 
     def _frozen(self, rec: ArmRecord, now: float) -> bool:
@@ -432,6 +433,7 @@ class Planner:
             or not isinstance(rec.inflight, PtpMove)
             or sweep is None
             or rec.q_report is None
+            or self.method.holds(rec, now)
         ):
             return False
         since = rec.t_changed if rec.moved else rec.t_released + self.expect_still
@@ -619,6 +621,7 @@ class Planner:
     def _dispatch(self, now: float) -> list[Action]:
         """Release what may be released now, arm by arm in order of their head's arrival."""
         out: list[Action] = []
+        self.method.on_update(now, out)
         held = self.holding_all()
         progressed = True
         while progressed:
@@ -689,7 +692,7 @@ class Planner:
         decision = self.method.decide(rec, head, sweep, now)
         if decision.go is not None:
             cmd, run_sweep = decision.go
-            self._release(rec, cmd, head.id, run_sweep, out, now)
+            self._release(rec, cmd, head.id, run_sweep, out, now, reserve=decision.reserve)
             if cmd.origin == "wp":
                 self.stats.waiting_positions += 1
                 rec.head_wp_used = True
@@ -718,12 +721,15 @@ class Planner:
         sweep: PathSweep | None,
         out: list[Action],
         now: float,
+        reserve: IntArray | None = None,
     ) -> None:
         if isinstance(cmd, PtpMove) and cmd.origin != "app" and sweep is not None:
             cmd = _follow(cmd, sweep)
         if sweep is not None and self.method.reserves:
-            # The rule every released motion obeys: its whole sweep is reserved first.
-            self.table.reserve(rec.index, sweep.elements)
+            # The rule every released motion obeys: its whole sweep is reserved first, or, for
+            # a guarded release, what of it is free (the controller gets a movement authority
+            # that ends before the first element another arm still holds).
+            self.table.reserve(rec.index, sweep.elements if reserve is None else reserve)
         rec.inflight = cmd
         rec.inflight_for = for_cmd
         rec.inflight_sweep = sweep
@@ -736,6 +742,7 @@ class Planner:
         origin = cmd.origin if isinstance(cmd, PtpMove) else "app"
         out.append(Release(rec.name, cmd, for_cmd))
         out.append(Notify(rec.name, Started(for_cmd, cmd.id, origin)))
+        self.method.on_release(rec, cmd, sweep, now, out)
 
     def fail_head(
         self, rec: ArmRecord, code: RejectCode, reason: str, out: list[Action], now: float

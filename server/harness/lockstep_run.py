@@ -22,12 +22,30 @@ import numpy.typing as npt
 from cospace.protocol.commands import Command, PtpMove, TaskEnd
 from cospace.robots.cell import CellConfig
 from cospace.server.core.cell_model import CellModel
-from cospace.server.core.events import Action, Done, Failed, Notify, Rejected, Release, TaskDone
+from cospace.server.core.events import (
+    Action,
+    Authorize,
+    Done,
+    Failed,
+    Hold,
+    Notify,
+    Rejected,
+    Release,
+    Resume,
+    TaskDone,
+)
 from cospace.server.core.methods.base import Method
 from cospace.server.core.planner import Planner
 from cospace.sim_backend import events as sim_events
 from cospace.sim_backend.controller import PathDeviation
 from cospace.sim_backend.lockstep import FeedbackFaults, LockstepSim
+from cospace.sim_backend.realtime import RealtimeSim
+
+OVERRUN_TOLERANCE = 1e-6
+"""Path (m) an arm may be seen past its authority limit before it counts (rounding)."""
+STOP_REGION_STRIDE = 4
+"""Every how many samples of an arm's true stop region the ground truth checks (samples are
+``max_speed * dt`` = 1 mm apart at the paper cell's 100 mm/s, so 4 mm)."""
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -71,6 +89,12 @@ class RunResult:
     commands_done: int = 0
     deadlock_failures: int = 0
     """Commands failed because their deadlock stayed unresolved (code ``deadlock``)."""
+    holds: int = 0
+    """Holds the planner issued (``guarded``)."""
+    resumes: int = 0
+    guarded_releases: int = 0
+    max_overrun_m: float = 0.0
+    """Largest distance an arm was ever past its movement authority (ground truth)."""
 
 
 def run_programs(
@@ -97,10 +121,13 @@ def run_programs(
     step with the time (s), the simulator (ground truth) and the planner, and ends the run
     early by returning True (the run then counts as not completed unless it was).
     """
-    sim = LockstepSim(
+    planner = Planner(cell, method)
+    guarded = hasattr(method, "guard_stats")
+    sim_class = RealtimeSim if guarded else LockstepSim
+    sim = sim_class(
         config, q_start, feedback_delay_s=feedback_delay_s, faults=faults, deviations=deviations
     )
-    planner = Planner(cell, method)
+    realtime = sim if isinstance(sim, RealtimeSim) else None
     dt = config.timing.sampling_period_s
     start_times = start_times or {}
     pending: dict[str, list[ProgramStep]] = {a: list(p) for a, p in programs.items()}
@@ -130,6 +157,12 @@ def run_programs(
                 label = getattr(cmd, "label", "") or cmd.id
                 labels[(act.arm, cmd.id)] = (label, origin)
                 sim.send(act.arm, cmd, now)
+            elif realtime is not None and isinstance(act, Authorize):
+                realtime.arm_controllers[act.arm].authorize(act.cmd_id, act.limit, act.expires)
+            elif realtime is not None and isinstance(act, Hold):
+                realtime.arm_controllers[act.arm].pause()
+            elif realtime is not None and isinstance(act, Resume):
+                realtime.arm_controllers[act.arm].resume()
             elif isinstance(act, Notify):
                 ev = act.event
                 if isinstance(ev, TaskDone):
@@ -187,6 +220,8 @@ def run_programs(
         feed_programs(now)
         if check_invariants and planner.method.reserves:
             problems = planner.check_invariants({a.name: sim.q(a.name) for a in config.arms})
+            if realtime is not None:
+                problems += _guard_truth(realtime, cell, planner, now)
             if problems:
                 violations += 1
                 if not first_violation:
@@ -217,4 +252,40 @@ def run_programs(
         first_violation=first_violation,
         realtime_factor=stats.realtime_factor,
         commands_done=sum(len(v) for v in done_ids.values()),
+        holds=getattr(getattr(method, "guard_stats", None), "holds", 0),
+        resumes=getattr(getattr(method, "guard_stats", None), "resumes", 0),
+        guarded_releases=getattr(getattr(method, "guard_stats", None), "guarded_releases", 0),
+        max_overrun_m=max(
+            (max(c.max_overrun, 0.0) for c in realtime.arm_controllers.values()), default=0.0
+        )
+        if realtime is not None
+        else 0.0,
     )
+
+
+def _guard_truth(sim: RealtimeSim, cell: CellModel, planner: Planner, now: float) -> list[str]:
+    """The guarded basis checked against the emulator's own trajectory and true stop data:
+    no arm is past its movement authority, and the path each arm under a partial authority
+    would still cover if a hold were issued now with the true latency (or the hold under way)
+    lies in its reservation.  (An arm released whole holds its whole remaining sweep, which the
+    reservation invariants already check.)"""
+    out: list[str] = []
+    for name, ctrl in sim.arm_controllers.items():
+        over = ctrl.authority_overrun()
+        if over > OVERRUN_TOLERANCE:
+            out.append(f"{name} {over * 1000:.2f} mm past its movement authority")
+        if not planner.method.holds(planner.arm(name), now):
+            continue
+        region = ctrl.stop_region()
+        if len(region) <= 1:
+            continue
+        arm = cell.arm_index(name)
+        picks = list(range(0, len(region), STOP_REGION_STRIDE))
+        if picks[-1] != len(region) - 1:
+            picks.append(len(region) - 1)
+        for i in picks:
+            occ = cell.occupancy(arm, region[i])
+            if not planner.table.contains(arm, occ):
+                out.append(f"{name}'s true stop region leaves its reservation")
+                break
+    return out

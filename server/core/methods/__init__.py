@@ -7,18 +7,25 @@
 - ``lookahead``: method 2 with waiting positions kept off earlier arms' next motions.
 - ``timed``: method 2 with waiting positions chosen and timed by expected arrival
   (:mod:`cospace.server.core.methods.timed`).
+- ``guarded``: ``timed``, plus entry into space other arms are still leaving under a movement
+  authority and a stop guard (:mod:`cospace.server.core.methods.guarded`); needs every arm's
+  declared stop data.
 """
 
 from __future__ import annotations
 
 from cospace.server.core.methods.allocation import Allocation
 from cospace.server.core.methods.base import Decision, Method
+from cospace.server.core.methods.guarded import Guarded
 from cospace.server.core.methods.interlock import Interlock
 from cospace.server.core.methods.lookahead import Lookahead
 from cospace.server.core.methods.none import NoAvoidance
 from cospace.server.core.methods.timed import Timed
 
-METHOD_NAMES = ("none", "interlock", "allocation", "lookahead", "timed")
+METHOD_NAMES = ("none", "interlock", "allocation", "lookahead", "timed", "guarded")
+DAEMON_METHOD_NAMES = ("none", "interlock", "allocation", "lookahead", "timed")
+"""The methods the daemon can run: ``guarded`` needs movement authorities and holds on the
+controller link, which are not on the wire yet (issue 15)."""
 
 
 def make_method(name: str) -> Method:
@@ -33,13 +40,17 @@ def make_method(name: str) -> Method:
         return Lookahead()
     if name == "timed":
         return Timed()
+    if name == "guarded":
+        return Guarded()
     raise ValueError(f"unknown method {name!r}; known: {', '.join(METHOD_NAMES)}")
 
 
 __all__ = [
+    "DAEMON_METHOD_NAMES",
     "METHOD_NAMES",
     "Allocation",
     "Decision",
+    "Guarded",
     "Interlock",
     "Lookahead",
     "Method",

@@ -5,12 +5,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numpy as np
+import numpy.typing as npt
+
 from cospace.protocol.commands import ControllerCommand, PtpMove
 from cospace.server.core.paths import PathSweep
 
 if TYPE_CHECKING:
     from cospace.server.core.events import Action
     from cospace.server.core.planner import ArmRecord, Planner
+
+IntArray = npt.NDArray[np.int64]
 
 
 @dataclass(frozen=True)
@@ -24,6 +29,8 @@ class Decision:
     go: tuple[PtpMove, PathSweep | None] | None = None
     reason: str = ""
     blocked_by: tuple[int, ...] = ()
+    reserve: IntArray | None = None
+    """Elements to reserve for ``go`` instead of its whole sweep (a guarded release only)."""
 
 
 class Method:
@@ -44,6 +51,26 @@ class Method:
     ) -> Decision:
         """Decide about ``rec``'s head motion (its sweep from where the arm stands)."""
         raise NotImplementedError
+
+    def on_release(
+        self,
+        rec: ArmRecord,
+        cmd: ControllerCommand,
+        sweep: PathSweep | None,
+        now: float,
+        out: list[Action],
+    ) -> None:
+        """``cmd`` of ``rec`` was just released along ``sweep``."""
+
+    def on_update(self, now: float, out: list[Action]) -> None:
+        """Called before every dispatch (after feedback, completions, ticks, submissions)."""
+
+    def on_tick(self, now: float, out: list[Action]) -> None:
+        """Called at every planner tick, after the watchdogs and the dispatch."""
+
+    def holds(self, rec: ArmRecord, now: float) -> bool:
+        """True while the method holds ``rec``'s motion (its feedback may stand still)."""
+        return False
 
     def on_done(self, rec: ArmRecord, cmd: ControllerCommand, now: float) -> None:
         """A released command of ``rec`` completed."""

@@ -1,0 +1,332 @@
+"""Method ``guarded``: enter space other arms are still leaving, under a movement authority.
+
+Every other method releases a motion only when its *whole* sweep is free, so an entering arm
+waits until the leaving arm has physically cleared all of the entering path.  ``guarded`` (the
+second safety basis, ``docs/design.md`` "Guarded release") releases it earlier:
+
+- **When.** The head motion's sweep is blocked only by arms that are *leaving* it: each is
+  running a motion whose whole remaining sweep it holds (no authority of its own pending), and
+  whose end pose (occupancy and standing shell there) misses the new sweep.  The leaving arm
+  therefore never needs the entering arm's space, so neither can block the other mid-path;
+  precedence goes by release order.  Otherwise the method is ``timed`` (waiting positions,
+  step-asides and their whole-path reservations unchanged).
+- **What it reserves.** Everything of the sweep that is free now; the rest (what leaving arms
+  still hold) is taken over element by element as feedback frees it, never before.
+- **The authority.** The arm may traverse the segments whose elements it all holds: the
+  limit is the first sample of the first segment needing an element it does not hold.  The
+  controller gets it (:class:`~cospace.server.core.events.Authorize`: path fraction,
+  configuration, expiry) and must bring the arm to rest before it; it is extended as elements
+  are taken over and renewed before it expires.
+- **The guard.** The planner's own channel: from the last report (segment reached, age), the
+  arm's speed bound and the declared stop data (hold latency, stop distance at full speed), it
+  issues :class:`~cospace.server.core.events.Hold` at the latest tick after which a hold could
+  no longer stop the arm before the limit, and :class:`~cospace.server.core.events.Resume` once
+  the limit has moved far enough ahead again.
+
+Relies on (besides what method 2 relies on): the declared stop data bounding the true one
+(hold latency, stop distance at any speed up to the bound), the speed bound, and the controller
+honouring the authority or the hold.  Lengths: m of tool path (``linear``) or rad of joint path
+(``joint``); times: s of planner time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import numpy.typing as npt
+
+from cospace.protocol.commands import ControllerCommand, PtpMove
+from cospace.robots.description import load_robot
+from cospace.robots.frames import MM
+from cospace.robots.stopping import StopData
+from cospace.server.core import intsets
+from cospace.server.core.events import Action, Authorize, Held, Hold, Notify, Resume, Resumed
+from cospace.server.core.methods.base import Decision
+from cospace.server.core.methods.timed import Timed
+from cospace.server.core.paths import PathSweep
+from cospace.server.core.reservations import FREE
+
+if TYPE_CHECKING:
+    from cospace.server.core.planner import ArmRecord, Planner
+
+IntArray = npt.NDArray[np.int64]
+
+AUTHORITY_TTL_S = 1.0
+"""Life (s) of a movement authority; the planner renews it at half of that.  Long enough that
+a renewal is never late on a healthy planner (it ticks every 10 ms), short enough that a
+stalled planner's arm is held within about a second."""
+RESUME_HYSTERESIS_S = 0.1
+"""A held arm is resumed only once the limit lies this much travel at full speed (s) beyond
+where a hold would be needed again: no hold/resume chatter at every report."""
+MIN_ENTRY_S = 0.2
+"""A guarded release needs a free prefix of at least this much travel at full speed (s) beyond
+the stop envelope: shorter, the arm would be held at once."""
+
+
+@dataclass
+class _Authority:
+    """A guarded arm's motion: its sweep, its limit and the guard's state."""
+
+    cmd_id: str
+    sweep: PathSweep
+    limit: int
+    """Samples ``0 .. limit`` may be reached; ``limit == sweep.segments``: the whole motion."""
+    expires: float
+    held: bool = False
+    hold_since: float = 0.0
+
+    @property
+    def complete(self) -> bool:
+        return self.limit >= self.sweep.segments
+
+
+@dataclass
+class GuardStats:
+    """Counters (benches): guarded releases, authority extensions, holds, resumes."""
+
+    guarded_releases: int = 0
+    extensions: int = 0
+    holds: int = 0
+    resumes: int = 0
+    held_s: float = 0.0
+    """Total time (s) arms spent held by the guard."""
+
+
+class Guarded(Timed):
+    """Method ``guarded`` (see the module docstring)."""
+
+    name = "guarded"
+
+    def __init__(self, horizon: int = 2, idle_grace_s: float = 0.1) -> None:
+        super().__init__(horizon=horizon, idle_grace_s=idle_grace_s)
+        self._auth: dict[int, _Authority] = {}
+        self.guard_stats = GuardStats()
+
+    def attach(self, planner: Planner) -> None:
+        """Refuses a cell whose arms do not all declare their stopping data."""
+        missing = [
+            f"arms.{i}.stop ({a.name})"
+            for i, a in enumerate(planner.cell.config.arms)
+            if a.stop is None
+        ]
+        if missing:
+            raise ValueError(
+                "method guarded needs every arm's declared stop data (hold latency, stop time "
+                f"and distance against speed): missing {', '.join(missing)}"
+            )
+        super().attach(planner)
+
+    # ----------------------------------------------------------------- data of an arm
+    def _stop(self, arm: int) -> StopData:
+        data = self.planner.cell.config.arms[arm].stop
+        if data is None:  # pragma: no cover - refused when the method is chosen
+            raise RuntimeError(f"arm {self.planner.arms[arm].name} declares no stop data")
+        return data
+
+    def _path_length(self, sweep: PathSweep) -> float:
+        """Length of ``sweep`` in the stop data's measure: m of tool path or rad of joint path."""
+        if sweep.model == "joint":
+            return float(np.linalg.norm(sweep.q[-1] - sweep.q[0]))
+        return sweep.length
+
+    def _speed_bound(self, arm: int, sweep: PathSweep) -> float:
+        """The arm's speed bound along ``sweep`` (m/s of tool path, or rad/s of joint path)."""
+        if sweep.model == "joint":
+            limits = load_robot(self.planner.cell.config.arms[arm].model).max_joint_speed
+            if limits is None:
+                return float("inf")
+            return float(np.linalg.norm(np.asarray(limits)))
+        return self.planner.timing.max_speed_mm_s * MM
+
+    def _envelope(self, arm: int, sweep: PathSweep, age: float) -> float:
+        """Path travel (same measure) an arm may still cover before it is at rest when a hold
+        is decided now, on a report ``age`` s old: full speed through the age, the next tick
+        and the hold latency, then the stop distance from full speed."""
+        stop = self._stop(arm)
+        v = self._speed_bound(arm, sweep)
+        tick = self.planner.cell.config.network.tick_period_s
+        return v * (age + tick + stop.hold_latency_s) + stop.distance(1.0)
+
+    # ----------------------------------------------------------------- deciding
+    def decide(
+        self, rec: ArmRecord, head: PtpMove, sweep: PathSweep | None, now: float
+    ) -> Decision:
+        """Whole-path release if free; else a guarded release into space being left; else as
+        ``timed`` (wait, or a waiting position)."""
+        assert sweep is not None
+        table = self.planner.table
+        blocked = table.blocked_elements(rec.index, sweep.elements)
+        if not np.any(blocked):
+            return super().decide(rec, head, sweep, now)
+        guarded = self._guarded(rec, sweep, blocked)
+        if guarded is not None:
+            return Decision(go=(head, sweep), reserve=guarded)
+        return super().decide(rec, head, sweep, now)
+
+    def _guarded(
+        self, rec: ArmRecord, sweep: PathSweep, blocked: npt.NDArray[np.bool_]
+    ) -> IntArray | None:
+        """The elements to reserve for a guarded release of ``sweep``, or None."""
+        p = self.planner
+        if p.cell.config.arms[rec.index].stop is None:
+            return None
+        owners = np.unique(p.table.owner[sweep.elements[blocked]])
+        for b in owners:
+            other = p.arms[int(b)]
+            if not self._leaving(other, sweep):
+                return None
+        first = int(sweep.first_segment[blocked].min())
+        length = self._path_length(sweep)
+        free_travel = float(sweep.s[first]) * length
+        need = self._envelope(rec.index, sweep, 0.0) + MIN_ENTRY_S * self._speed_bound(
+            rec.index, sweep
+        )
+        if free_travel <= need:
+            return None
+        return sweep.elements[~blocked]
+
+    def _leaving(self, other: ArmRecord, sweep: PathSweep) -> bool:
+        """True when ``other`` is leaving ``sweep``: it runs a motion whose whole remaining
+        sweep it holds, and its end pose misses ``sweep``."""
+        if other.state != "BUSY" or not isinstance(other.inflight, PtpMove):
+            return False
+        own = other.inflight_sweep
+        if own is None:
+            return False
+        auth = self._auth.get(other.index)
+        if auth is not None and not auth.complete:
+            return False
+        cell = self.planner.cell
+        q_end = own.q[-1]
+        end = intsets.union(
+            cell.occupancy(other.index, q_end), cell.standing_shell(other.index, q_end)
+        )
+        return not intsets.intersects(end, sweep.elements)
+
+    # ----------------------------------------------------------------- authority
+    def _limit(self, arm: int, sweep: PathSweep) -> int:
+        """The last sample ``arm`` may reach: the first segment needing an element it does not
+        hold (all of them held: the end)."""
+        mine = self.planner.table.owner[sweep.elements] == arm
+        if bool(np.all(mine)):
+            return sweep.segments
+        return int(sweep.first_segment[~mine].min())
+
+    def _authorize(self, rec: ArmRecord, auth: _Authority, now: float, out: list[Action]) -> None:
+        auth.expires = now + AUTHORITY_TTL_S
+        sw = auth.sweep
+        out.append(
+            Authorize(
+                rec.name,
+                auth.cmd_id,
+                1.0 if auth.complete else float(sw.s[auth.limit]),
+                tuple(float(v) for v in sw.q[auth.limit]),
+                auth.expires,
+            )
+        )
+
+    def on_release(
+        self,
+        rec: ArmRecord,
+        cmd: ControllerCommand,
+        sweep: PathSweep | None,
+        now: float,
+        out: list[Action],
+    ) -> None:
+        self._auth.pop(rec.index, None)
+        if sweep is None or not isinstance(cmd, PtpMove):
+            return
+        limit = self._limit(rec.index, sweep)
+        if limit >= sweep.segments:
+            return  # a whole-path release: no authority needed
+        auth = _Authority(cmd.id, sweep, limit, now)
+        self._auth[rec.index] = auth
+        self.guard_stats.guarded_releases += 1
+        self._authorize(rec, auth, now, out)
+
+    def on_update(self, now: float, out: list[Action]) -> None:
+        """Take over what leaving arms freed, extend authorities, renew them, guard."""
+        p = self.planner
+        for arm, auth in list(self._auth.items()):
+            rec = p.arms[arm]
+            if rec.inflight is None or rec.inflight.id != auth.cmd_id:
+                self._auth.pop(arm, None)
+                continue
+            sw = auth.sweep
+            if not auth.complete:
+                owner = p.table.owner[sw.elements]
+                free = sw.elements[owner == FREE]
+                if free.size and not p.draining:
+                    p.table.reserve(arm, free)
+                limit = self._limit(arm, sw)
+                if limit > auth.limit:
+                    auth.limit = limit
+                    self.guard_stats.extensions += 1
+                    self._authorize(rec, auth, now, out)
+                    continue
+            if now >= auth.expires - 0.5 * AUTHORITY_TTL_S:
+                self._authorize(rec, auth, now, out)
+        self._guard(now, out)
+
+    def on_tick(self, now: float, out: list[Action]) -> None:
+        self._guard(now, out)
+
+    def _guard(self, now: float, out: list[Action]) -> None:
+        """Hold an arm whose worst-case stop would pass its limit at the next tick; resume a
+        held one whose limit has moved far enough ahead."""
+        p = self.planner
+        for arm, auth in self._auth.items():
+            rec = p.arms[arm]
+            sw = auth.sweep
+            if auth.complete:
+                if auth.held:
+                    self._resume(rec, auth, now, out)
+                continue
+            length = self._path_length(sw)
+            t_seen = rec.t_feedback if rec.t_feedback is not None else now
+            age = max(0.0, now - t_seen) + p.timing.feedback_delay_s
+            reached = float(sw.s[min(rec.progress + 1, sw.segments)]) * length
+            limit = float(sw.s[auth.limit]) * length
+            worst = reached + self._envelope(arm, sw, age)
+            if not auth.held and worst >= limit:
+                auth.held = True
+                auth.hold_since = now
+                self.guard_stats.holds += 1
+                why = f"entering space {self._holders(arm, sw)} still leaves"
+                out.append(Hold(rec.name, why))
+                out.append(Notify(rec.name, Held(rec.inflight_for, why)))
+            elif auth.held:
+                margin = RESUME_HYSTERESIS_S * self._speed_bound(arm, sw)
+                if worst + margin < limit:
+                    self._resume(rec, auth, now, out)
+
+    def _resume(self, rec: ArmRecord, auth: _Authority, now: float, out: list[Action]) -> None:
+        auth.held = False
+        self.guard_stats.resumes += 1
+        self.guard_stats.held_s += now - auth.hold_since
+        out.append(Resume(rec.name))
+        out.append(Notify(rec.name, Resumed(rec.inflight_for)))
+
+    def _holders(self, arm: int, sweep: PathSweep) -> str:
+        owner = self.planner.table.owner[sweep.elements]
+        names = [self.planner.arms[int(b)].name for b in np.unique(owner) if b not in (FREE, arm)]
+        return ", ".join(names) or "another arm"
+
+    def holds(self, rec: ArmRecord, now: float) -> bool:
+        auth = self._auth.get(rec.index)
+        return auth is not None and not auth.complete
+
+    def on_done(self, rec: ArmRecord, cmd: ControllerCommand, now: float) -> None:
+        self._end(rec, now)
+        super().on_done(rec, cmd, now)
+
+    def on_failed(self, rec: ArmRecord, now: float) -> None:
+        self._end(rec, now)
+        super().on_failed(rec, now)
+
+    def _end(self, rec: ArmRecord, now: float) -> None:
+        auth = self._auth.pop(rec.index, None)
+        if auth is not None and auth.held:
+            self.guard_stats.held_s += now - auth.hold_since

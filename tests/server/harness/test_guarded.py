@@ -1,0 +1,152 @@
+"""Method ``guarded`` in the lockstep simulator with MuJoCo ground truth (Table 3 twice).
+
+The checks that make the basis falsifiable: with the declared stop data equal to the
+emulator's true data the run is collision- and violation-free and faster than whole-path
+reservation; with a controller that stops later than its cell declares, or one that ignores
+both the authority and the hold, the ground truth reports violations.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from typing import Any
+
+import pytest
+
+from cospace.clients.scenarios.table3 import table3_program
+from cospace.deploy import PAPER_CELL
+from cospace.robots.cell import CellConfig, load_cell, parse_cell
+from cospace.server.core.cell_model import CellModel
+from cospace.server.core.methods import Guarded, make_method
+from cospace.server.core.planner import Planner
+from cospace.server.harness.apps import load_case
+from cospace.server.harness.lockstep_run import RunResult, run_programs
+from cospace.server.harness.scenario_setup import moves, start_configuration
+from cospace.sim_backend.lockstep import LockstepSim
+from cospace.sim_backend.realtime import InterruptibleController, RealtimeSim
+
+
+def _run(config: CellConfig, method: str = "guarded") -> RunResult:
+    cell = CellModel(config)
+    arms = [a.name for a in config.arms[:2]]
+    programs = {a: moves(a, table3_program(a)) for a in arms}
+    q_start = {a: start_configuration(cell, a, table3_program(a)[0][1]) for a in arms}
+    return run_programs(config, cell, make_method(method), programs, q_start, t_max=120.0)
+
+
+@pytest.fixture(scope="module")
+def paper() -> CellConfig:
+    return load_cell(PAPER_CELL)
+
+
+@pytest.fixture(scope="module")
+def guarded_run(paper: CellConfig) -> RunResult:
+    return _run(paper)
+
+
+def test_guarded_is_safe_and_beats_whole_path_reservation(
+    paper: CellConfig, guarded_run: RunResult
+) -> None:
+    r = guarded_run
+    assert r.completed and not r.failed
+    assert r.collisions == 0
+    assert r.invariant_violations == 0, r.first_violation
+    assert r.max_overrun_m <= 1e-6
+    assert r.guarded_releases >= 1
+    timed = _run(paper, "timed")
+    assert r.makespan < timed.makespan - 2.0  # measured: 32.4 s against 36.4 s
+
+
+def _variant(**emulated: Any) -> CellConfig:
+    data = tomllib.loads(PAPER_CELL.read_text(encoding="utf-8"))
+    for arm in data["arms"]:
+        arm["emulated_stop"] = {**arm["stop"], **emulated}
+    return parse_cell(data, "paper-variant")
+
+
+def _handover(config: CellConfig) -> RunResult:
+    """The handover scenario (Ex. 7), where the guard has to hold the entering arm."""
+    case = load_case("handover")
+    return run_programs(
+        config,
+        CellModel(config),
+        Guarded(),
+        case.programs,
+        case.q_start,
+        start_times=case.start_times,
+        t_max=case.t_max,
+    )
+
+
+def test_the_guard_holds_and_resumes_where_the_leaving_arm_is_slow(paper: CellConfig) -> None:
+    r = _handover(paper)
+    assert r.holds >= 1 and r.resumes == r.holds
+    assert r.collisions == 0 and r.invariant_violations == 0, r.first_violation
+    assert r.completed and not r.failed
+
+
+def test_a_controller_slower_to_hold_than_declared_is_caught() -> None:
+    """True hold latency 0.5 s against the declared 0.1 s: where a hold issued now would
+    leave the arm is outside its reservation (the controller's own authority check, which
+    needs no link, still keeps it short of the limit)."""
+    r = _handover(_variant(hold_latency_s=0.5))
+    assert r.invariant_violations > 0
+    assert "true stop region leaves its reservation" in r.first_violation
+    assert r.collisions == 0
+
+
+def _stop_leaving_arm_dead(config: CellConfig) -> RunResult:
+    """Handover with the leaving arm stopped dead (braking to rest, never going on) as soon as
+    another arm first enters its space under a partial authority."""
+    case = load_case("handover")
+    cell = CellModel(config)
+    method = Guarded()
+    stopped: list[str] = []
+
+    def on_step(now: float, sim: LockstepSim, planner: Planner) -> bool:
+        if stopped:
+            return now > 40.0
+        for rec in planner.arms:
+            if method.holds(rec, now):
+                for other in planner.arms:
+                    if other.index != rec.index and other.state == "BUSY":
+                        assert isinstance(sim, RealtimeSim)
+                        sim.arm_controllers[other.name]._add("pause")  # dead: no resume
+                        stopped.append(other.name)
+        return False
+
+    return run_programs(
+        config,
+        cell,
+        method,
+        case.programs,
+        case.q_start,
+        start_times=case.start_times,
+        t_max=case.t_max,
+        on_step=on_step,
+    )
+
+
+def test_a_leaving_arm_that_stops_dead_holds_the_entering_one(paper: CellConfig) -> None:
+    r = _stop_leaving_arm_dead(paper)
+    assert r.collisions == 0
+    assert r.invariant_violations == 0, r.first_violation
+    assert r.max_overrun_m <= 1e-6
+
+
+def test_a_controller_ignoring_authority_and_hold_is_caught(
+    paper: CellConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(InterruptibleController, "authorize", lambda self, *a: None)
+    monkeypatch.setattr(InterruptibleController, "pause", lambda self: None)
+    r = _stop_leaving_arm_dead(paper)
+    assert r.invariant_violations > 0  # and a collision: nothing stopped the entering arm
+    assert "reservation" in r.first_violation, r.first_violation
+
+
+def test_guarded_needs_declared_stop_data() -> None:
+    data = tomllib.loads(PAPER_CELL.read_text(encoding="utf-8"))
+    del data["arms"][1]["stop"]
+    config = parse_cell(data, "no-stop")
+    with pytest.raises(ValueError, match=r"arms\.1\.stop \(arm2\)"):
+        Planner(CellModel(config), Guarded())
