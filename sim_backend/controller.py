@@ -123,6 +123,9 @@ class _Execution:
     q_end: FloatArray
     k_last: int
     """Last sampling instant strictly before ``t_end``; the command is done after it."""
+    path_offset: float = 0.0
+    """Path length (m or rad) of the command covered before ``samples[0]``: non-zero for the
+    rest of a motion resumed after a hold (:mod:`cospace.sim_backend.realtime`)."""
 
 
 class PlanError(Exception):

@@ -95,12 +95,10 @@ class InterruptibleController(EmulatedController):
         ``expired`` (its authority expired unrenewed; latched until :meth:`resume`)."""
         self._authority: dict[str, tuple[float, float]] = {}
         """Command id -> (limit as a path fraction, expiry in s of controller time)."""
-        self._cum: tuple[int, FloatArray] | None = None
-        """(id of an execution's samples, their cumulative path length): a cache."""
+        self._cum: tuple[_Execution, FloatArray] | None = None
+        """(an execution, the cumulative path length along its samples): a cache."""
         self._path_total: dict[str, float] = {}
         """Command id -> the length of its whole path (m or rad), from its first execution."""
-        self._offset: dict[int, float] = {}
-        """id of a re-accelerated execution's samples -> path length before its first one."""
         self.max_overrun = 0.0
         """Largest distance (m or rad of path) the arm was ever seen past its authority."""
         self._frozen_at_k: int | None = None
@@ -359,9 +357,7 @@ class InterruptibleController(EmulatedController):
         samples, _ = self._along(orig.samples, x)
         ex = self._continue(orig, samples)
         ex.q_end = orig.q_end
-        self._offset[id(ex.samples)] = self._offset.get(id(orig.samples), 0.0) + float(
-            np.interp(x0, grid, cum)
-        )
+        ex.path_offset = orig.path_offset + float(np.interp(x0, grid, cum))
         return ex
 
     @staticmethod
@@ -413,10 +409,9 @@ class InterruptibleController(EmulatedController):
 
     def _cumulative(self, ex: _Execution) -> FloatArray:
         """Cumulative path length along ``ex.samples`` (from its first sample)."""
-        key = id(ex.samples)
-        if self._cum is None or self._cum[0] != key:
-            self._cum = (key, self._path_length(ex.samples))
-            if key not in self._offset:
+        if self._cum is None or self._cum[0] is not ex:
+            self._cum = (ex, self._path_length(ex.samples))
+            if ex.path_offset == 0.0:
                 self._path_total.setdefault(ex.cmd.id, float(self._cum[1][-1]))
         return self._cum[1]
 
@@ -429,7 +424,7 @@ class InterruptibleController(EmulatedController):
         cum = self._cumulative(ex)
         here = float(np.interp(j, np.arange(len(cum), dtype=np.float64), cum))
         total = self._path_total.get(ex.cmd.id, float(cum[-1]))
-        return auth[0] * total - (self._offset.get(id(ex.samples), 0.0) + here)
+        return auth[0] * total - (ex.path_offset + here)
 
     def _rest_index(self) -> float:
         """Fractional sample index of the interrupted motion where the arm is now."""
@@ -439,6 +434,9 @@ class InterruptibleController(EmulatedController):
             j = min(max(self.k - br.k_first, 0), len(xs) - 1) if len(xs) else 0
             return float(xs[j]) if len(xs) else 0.0
         ex = self._current
+        if ex is not None and self._frozen_at_k is not None:
+            j = self._frozen_at_k - ex.k_first  # held before it moved: where it froze
+            return float(min(max(j, 0), max(len(ex.samples) - 1, 0)))
         at = None if ex is None else self._index(ex)
         return 0.0 if at is None else float(at)
 
@@ -517,7 +515,6 @@ class InterruptibleController(EmulatedController):
             if isinstance(ev, Done | Failed):
                 self._authority.pop(ev.cmd_id, None)
                 self._path_total.pop(ev.cmd_id, None)
-                self._offset.clear()
         if not self._stopped:
             return events
         out: list[ControllerEvent] = []

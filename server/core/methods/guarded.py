@@ -60,9 +60,11 @@ stalled planner's arm is held within about a second."""
 RESUME_HYSTERESIS_S = 0.1
 """A held arm is resumed only once the limit lies this much travel at full speed (s) beyond
 where a hold would be needed again: no hold/resume chatter at every report."""
-MIN_ENTRY_S = 0.2
-"""A guarded release needs a free prefix of at least this much travel at full speed (s) beyond
-the stop envelope: shorter, the arm would be held at once."""
+MIN_ENTRY_M = 0.0
+"""Free prefix (m or rad of path) a guarded release needs.  None: a motion released with a
+limit closer than its stop envelope is held at once (in the same call that releases it) and
+starts when the leaving arm has freed enough; meanwhile its controller has accepted it, so
+the command overhead is spent while waiting."""
 
 
 @dataclass
@@ -178,12 +180,7 @@ class Guarded(Timed):
             if not self._leaving(other, sweep):
                 return None
         first = int(sweep.first_segment[blocked].min())
-        length = self._path_length(sweep)
-        free_travel = float(sweep.s[first]) * length
-        need = self._envelope(rec.index, sweep, 0.0) + MIN_ENTRY_S * self._speed_bound(
-            rec.index, sweep
-        )
-        if free_travel <= need:
+        if float(sweep.s[first]) * self._path_length(sweep) < MIN_ENTRY_M:
             return None
         return sweep.elements[~blocked]
 
@@ -245,6 +242,7 @@ class Guarded(Timed):
         self._auth[rec.index] = auth
         self.guard_stats.guarded_releases += 1
         self._authorize(rec, auth, now, out)
+        self._guard_arm(rec.index, auth, now, out)  # a hold, if needed, goes with the release
 
     def on_update(self, now: float, out: list[Action]) -> None:
         """Take over what leaving arms freed, extend authorities, renew them, guard."""
@@ -276,31 +274,34 @@ class Guarded(Timed):
     def _guard(self, now: float, out: list[Action]) -> None:
         """Hold an arm whose worst-case stop would pass its limit at the next tick; resume a
         held one whose limit has moved far enough ahead."""
-        p = self.planner
         for arm, auth in self._auth.items():
-            rec = p.arms[arm]
-            sw = auth.sweep
-            if auth.complete:
-                if auth.held:
-                    self._resume(rec, auth, now, out)
-                continue
-            length = self._path_length(sw)
-            t_seen = rec.t_feedback if rec.t_feedback is not None else now
-            age = max(0.0, now - t_seen) + p.timing.feedback_delay_s
-            reached = float(sw.s[min(rec.progress + 1, sw.segments)]) * length
-            limit = float(sw.s[auth.limit]) * length
-            worst = reached + self._envelope(arm, sw, age)
-            if not auth.held and worst >= limit:
-                auth.held = True
-                auth.hold_since = now
-                self.guard_stats.holds += 1
-                why = f"entering space {self._holders(arm, sw)} still leaves"
-                out.append(Hold(rec.name, why))
-                out.append(Notify(rec.name, Held(rec.inflight_for, why)))
-            elif auth.held:
-                margin = RESUME_HYSTERESIS_S * self._speed_bound(arm, sw)
-                if worst + margin < limit:
-                    self._resume(rec, auth, now, out)
+            self._guard_arm(arm, auth, now, out)
+
+    def _guard_arm(self, arm: int, auth: _Authority, now: float, out: list[Action]) -> None:
+        p = self.planner
+        rec = p.arms[arm]
+        sw = auth.sweep
+        if auth.complete:
+            if auth.held:
+                self._resume(rec, auth, now, out)
+            return
+        length = self._path_length(sw)
+        t_seen = rec.t_feedback if rec.t_feedback is not None else now
+        age = max(0.0, now - t_seen) + p.timing.feedback_delay_s
+        reached = float(sw.s[min(rec.progress + 1, sw.segments)]) * length
+        limit = float(sw.s[auth.limit]) * length
+        worst = reached + self._envelope(arm, sw, age)
+        if not auth.held and worst >= limit:
+            auth.held = True
+            auth.hold_since = now
+            self.guard_stats.holds += 1
+            why = f"entering space {self._holders(arm, sw)} still leaves"
+            out.append(Hold(rec.name, why))
+            out.append(Notify(rec.name, Held(rec.inflight_for, why)))
+        elif auth.held:
+            margin = RESUME_HYSTERESIS_S * self._speed_bound(arm, sw)
+            if worst + margin < limit:
+                self._resume(rec, auth, now, out)
 
     def _resume(self, rec: ArmRecord, auth: _Authority, now: float, out: list[Action]) -> None:
         auth.held = False
