@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     except CellFileError as err:
         print(f"cospace: {err}", file=sys.stderr)
         return EXIT_BAD_CELL
-    report, results = run_table4(config, methods=METHOD_NAMES, charts=args.charts)
+    report, results = run_table4(config, methods=METHOD_NAMES, charts=args.charts, oracle=True)
     improved: dict[str, Any] = {}
     for m, r in results.items():
         if m in ("none", "interlock", "allocation"):

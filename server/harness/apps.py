@@ -222,6 +222,8 @@ def summarise_case(
             "waiting_positions": r.waiting_positions,
             "step_asides": r.step_asides,
             "invariant_violations": r.invariant_violations,
+            "holds": r.holds,
+            "resumes": r.resumes,
             "oracle_gap": _r(r.makespan / t_orc - 1.0, 4) if orc is not None else None,
             "untimed_gap": _r(r.makespan / t_unt - 1.0, 4) if untimed is not None else None,
         }

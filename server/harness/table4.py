@@ -17,11 +17,14 @@ from cospace.robots.cell import CellConfig
 from cospace.server.core.cell_model import CellModel
 from cospace.server.core.methods import make_method
 from cospace.server.harness.charts import write_chart
-from cospace.server.harness.lockstep_run import RunResult, run_programs
+from cospace.server.harness.lockstep_run import ProgramStep, RunResult, run_programs
+from cospace.server.harness.oracle import oracle_for_programs
 from cospace.server.harness.scenario_setup import moves, start_configuration
 
 PAPER = {"T1": 23.6, "T2": 40.7, "T3": 35.9, "Q": 0.28}
 """The paper's Table 4 figures (s) and Q."""
+HOLD_LATENCIES_S = (0.05, 0.1, 0.2, 0.5)
+"""Declared hold latencies (s) of the ``guarded`` Q table (the emulator's true latency equal)."""
 
 
 def q_value(t1: float, t2: float, t: float) -> float:
@@ -36,8 +39,14 @@ def run_table4(
     cell: CellModel | None = None,
     methods: tuple[str, ...] = ("none", "interlock", "allocation"),
     charts: Path | None = None,
+    *,
+    oracle: bool = False,
 ) -> tuple[dict[str, Any], dict[str, RunResult]]:
-    """Run Table 3 twice with each method; returns (report dict, raw results by method)."""
+    """Run Table 3 twice with each method; returns (report dict, raw results by method).
+
+    ``oracle``: also the offline optimum with and without timing bets (``T_oracle``,
+    ``T_oracle_untimed``).  With ``guarded`` among ``methods``, Q of ``guarded`` against the
+    declared hold latency (``guarded_Q_by_hold_latency``)."""
     cell = cell or CellModel(config)
     arms = [a.name for a in config.arms[:2]]
     programs = {a: moves(a, table3_program(a)) for a in arms}
@@ -73,9 +82,41 @@ def run_table4(
         "step_asides": {m: r.step_asides for m, r in results.items()},
         "invariant_violations": {m: r.invariant_violations for m, r in results.items()},
         "completed": {m: r.completed for m, r in results.items()},
+        "holds": {m: r.holds for m, r in results.items()},
+        "resumes": {m: r.resumes for m, r in results.items()},
         "wall_s": {m: round(w, 2) for m, w in wall.items()},
     }
+    if oracle:
+        for key, position_only in (("T_oracle", False), ("T_oracle_untimed", True)):
+            best = oracle_for_programs(cell, programs, q_start, position_only=position_only)
+            report[key] = round(best.makespan_s, 3)
+    if "guarded" in methods and all(a.stop is not None for a in config.arms):
+        report["guarded_Q_by_hold_latency"] = {
+            f"{lat:g}": round(
+                q_value(t1, t2, _guarded_with_latency(config, lat, programs, q_start).makespan),
+                4,
+            )
+            for lat in HOLD_LATENCIES_S
+        }
     return report, results
+
+
+def _guarded_with_latency(
+    config: CellConfig,
+    latency_s: float,
+    programs: dict[str, list[ProgramStep]],
+    q_start: dict[str, Any],
+) -> RunResult:
+    """Table 3 with ``guarded`` on ``config`` with every arm's declared (and so the emulator's
+    true) hold latency set to ``latency_s``."""
+    arms = []
+    for a in config.arms:
+        assert a.stop is not None
+        arms.append(
+            a.model_copy(update={"stop": a.stop.model_copy(update={"hold_latency_s": latency_s})})
+        )
+    variant = config.model_copy(update={"arms": arms})
+    return run_programs(variant, CellModel(variant), make_method("guarded"), programs, q_start)
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -89,12 +130,23 @@ def format_report(report: dict[str, Any]) -> str:
         f"{'T3 method 2 [s]':24}{report['T3']:>10.2f}{p['T3']:>10.1f}",
         f"{'Q':24}{report['Q']:>10.3f}{p['Q']:>10.2f}",
         "",
-        f"{'method':12}{'collisions':>11}{'clearance mm':>14}{'WP':>5}{'D':>5}{'wall s':>8}",
+        f"{'method':12}{'collisions':>11}{'clearance mm':>14}{'WP':>5}{'D':>5}{'holds':>7}"
+        f"{'wall s':>8}",
     ]
     for m in report["collisions"]:
         clear = report["min_clearance_mm"][m]
         lines.append(
             f"{m:12}{report['collisions'][m]:>11}{'' if clear is None else f'{clear:.1f}':>14}"
-            f"{report['waiting_positions'][m]:>5}{report['step_asides'][m]:>5}{report['wall_s'][m]:>8.2f}"
+            f"{report['waiting_positions'][m]:>5}{report['step_asides'][m]:>5}"
+            f"{report['holds'][m]:>7}{report['wall_s'][m]:>8.2f}"
+        )
+    for key in ("T_oracle", "T_oracle_untimed"):
+        if key in report:
+            lines.append(f"{key} [s]: {report[key]:.2f}")
+    by_latency = report.get("guarded_Q_by_hold_latency")
+    if by_latency:
+        lines.append(
+            "guarded Q by declared hold latency: "
+            + ", ".join(f"{lat} s: {q:.3f}" for lat, q in by_latency.items())
         )
     return "\n".join(lines)
