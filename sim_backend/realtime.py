@@ -184,7 +184,16 @@ class InterruptibleController(EmulatedController):
         ex = self._current
         if "authority" in self._reasons and ex is not None:
             base = self._braking[0] if self._braking is not None else ex
-            if base.cmd.id == cmd_id and self._room(base, self._rest_index()) > 0.0:
+            if base.cmd.id != cmd_id:
+                return
+            v = self._braking_speed()
+            frac = (
+                v / (self.timing.max_speed_mm_s * MM)
+                if self.true_stop.distance_unit == "mm"
+                else 1.0
+            )
+            # go on only if braking from the pace it has now would still end short of the limit
+            if self._room(base, self._rest_index()) > self.true_stop.distance(frac) + v * self.dt:
                 self._drop("authority")
 
     def _add(self, reason: str) -> None:
@@ -440,6 +449,18 @@ class InterruptibleController(EmulatedController):
         at = None if ex is None else self._index(ex)
         return 0.0 if at is None else float(at)
 
+    def _braking_speed(self) -> float:
+        """Path speed (m/s or rad/s) of an arm still braking, else 0."""
+        if self._braking is None or self._current is None or self.k >= self._current.k_last:
+            return 0.0
+        orig, xs = self._braking
+        j = self.k - self._current.k_first
+        if j < 1 or j >= len(xs):
+            return 0.0
+        cum = self._cumulative(orig)
+        grid = np.arange(len(cum), dtype=np.float64)
+        return float(np.interp(xs[j], grid, cum) - np.interp(xs[j - 1], grid, cum)) / self.dt
+
     def _check_authority(self) -> None:
         """Before the next instant: brake now if braking one instant later could pass the
         authority limit (true stop data, no latency: the controller's own check); hold,
@@ -453,10 +474,12 @@ class InterruptibleController(EmulatedController):
         if self.t >= auth[1]:
             self._add("expired")
             return
-        j = self._index(ex)
-        if auth[0] >= 1.0 or j is None or len(ex.samples) < 2:
+        if auth[0] >= 1.0 or len(ex.samples) < 2:
             return
-        nxt = min(j + 1, len(ex.samples) - 1)
+        j = self._index(ex)
+        if j is None and self.k - ex.k_first != -1:
+            return  # not moving along its path, nor about to take its first sample
+        nxt = 0 if j is None else min(j + 1, len(ex.samples) - 1)
         cum = self._cumulative(ex)
         _, frac = self.speed_fraction(ex.samples, cum, nxt)
         if self._room(ex, nxt) <= self.true_stop.distance(frac) + 1e-12:

@@ -134,6 +134,18 @@ def test_a_leaving_arm_that_stops_dead_holds_the_entering_one(paper: CellConfig)
     assert r.max_overrun_m <= 1e-6
 
 
+@pytest.mark.parametrize("ignored", ["authorize", "pause"])
+def test_either_channel_alone_keeps_the_entering_arm_short(
+    paper: CellConfig, monkeypatch: pytest.MonkeyPatch, ignored: str
+) -> None:
+    """The controller ignores its movement authority (the planner's hold must do) or the
+    planner's hold (its own authority check must do), and the leaving arm stops dead."""
+    monkeypatch.setattr(InterruptibleController, ignored, lambda self, *a: None)
+    r = _stop_leaving_arm_dead(paper)
+    assert r.collisions == 0
+    assert r.invariant_violations == 0, r.first_violation
+
+
 def test_a_controller_ignoring_authority_and_hold_is_caught(
     paper: CellConfig, monkeypatch: pytest.MonkeyPatch
 ) -> None:
