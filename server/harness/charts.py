@@ -1,5 +1,6 @@
 """Command charts in the style of the paper's Fig. 15: one row per arm, one box per executed
-command, waiting-position moves marked W and step-asides marked D."""
+command, waiting-position moves marked W and step-asides marked D; the time an arm was held by
+the ``guarded`` method's stop guard is a hatched band across its row, marked H."""
 
 from __future__ import annotations
 
@@ -21,7 +22,18 @@ def write_chart(boxes: list[ChartBox], arms: list[str], title: str, path: Path) 
     fig, ax = plt.subplots(figsize=(max(8.0, end / 3.0), 0.9 * len(arms) + 1.2))
     for row, arm in enumerate(arms):
         y = len(arms) - 1 - row
-        for b in (b for b in boxes if b.arm == arm):
+        for b in (b for b in boxes if b.arm == arm and b.origin == "hold"):
+            ax.broken_barh(
+                [(b.t_start, max(b.t_end - b.t_start, 0.02))],
+                (y - 0.45, 0.9),
+                facecolors="none",
+                edgecolors="#d62728",
+                hatch="////",
+                linewidth=0.8,
+                zorder=3,
+            )
+            ax.text(b.t_start, y + 0.38, "H", ha="left", va="center", fontsize=7, color="#d62728")
+        for b in (b for b in boxes if b.arm == arm and b.origin != "hold"):
             ax.broken_barh(
                 [(b.t_start, max(b.t_end - b.t_start, 0.02))],
                 (y - 0.35, 0.7),

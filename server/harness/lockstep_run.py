@@ -135,6 +135,8 @@ def run_programs(
     labels: dict[tuple[str, str], tuple[str, str]] = {}
     open_box: dict[str, tuple[str, float]] = {}
     chart: list[ChartBox] = []
+    held_since: dict[str, float] = {}
+    """Arms the planner holds, and since when (s): ``hold`` boxes of the chart."""
     app_ids = {
         a: {s.command.id for s in p if not isinstance(s.command, TaskEnd)}
         for a, p in programs.items()
@@ -161,8 +163,11 @@ def run_programs(
                 realtime.arm_controllers[act.arm].authorize(act.cmd_id, act.limit, act.expires)
             elif realtime is not None and isinstance(act, Hold):
                 realtime.arm_controllers[act.arm].pause()
+                held_since.setdefault(act.arm, now)
             elif realtime is not None and isinstance(act, Resume):
                 realtime.arm_controllers[act.arm].resume()
+                if act.arm in held_since:
+                    chart.append(ChartBox(act.arm, "H", "hold", held_since.pop(act.arm), now))
             elif isinstance(act, Notify):
                 ev = act.event
                 if isinstance(ev, TaskDone):
