@@ -66,4 +66,9 @@ def test_cli_json_has_the_documented_keys(capsys: pytest.CaptureFixture[str]) ->
         "step_asides",
     ):
         assert key in out
-    assert set(out["collisions"]) >= {"none", "interlock", "allocation"}
+    assert set(out["collisions"]) >= {"none", "interlock", "allocation", "guarded"}
+    assert out["collisions"]["guarded"] == 0 and out["invariant_violations"]["guarded"] == 0
+    assert out["improved"]["guarded"]["T"] < out["improved"]["timed"]["T"]
+    assert out["T_oracle"] <= out["improved"]["guarded"]["T"] <= out["T_oracle_untimed"]
+    assert set(out["guarded_Q_by_hold_latency"]) == {"0.05", "0.1", "0.2", "0.5"}
+    assert set(out["holds"]) == set(out["collisions"])
