@@ -188,7 +188,12 @@ def run_kinematics(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add the ``bench`` subcommand (with ``kinematics``) to the ``cospace`` parser."""
-    bench = subparsers.add_parser("bench", help="benchmarks (timings, not tests)")
+    bench = subparsers.add_parser(
+        "bench",
+        help="benchmarks (timings, not tests)",
+        description="Benchmarks: the paper's experiments (table4, apps, oracle, run) and "
+        "timings of the planner, kinematics and relay (kinematics, latency, scale).",
+    )
     sub = bench.add_subparsers(dest="bench_command", required=True, metavar="BENCHMARK")
     kin = sub.add_parser(
         "kinematics",

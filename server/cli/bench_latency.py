@@ -60,9 +60,21 @@ def run(args: argparse.Namespace) -> int:
 
 def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``latency`` to the ``bench`` subcommands."""
-    p = sub.add_parser("latency", help="planner admission/feedback/deadlock and relay latency, µs")
-    p.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
-    p.add_argument("--json", action="store_true")
+    p = sub.add_parser(
+        "latency",
+        help="planner admission/feedback/deadlock and relay latency, µs",
+        description="Time, in µs (p50/p99), the planner's admission of a 300 mm move, a "
+        "feedback update and a deadlock check, and the relay of an application's move to its "
+        "controller over loopback sockets (asyncio and uvloop, 2 and 8 clients).",
+    )
+    p.add_argument(
+        "--cell",
+        type=cell_argument,
+        default=PAPER_CELL,
+        metavar="FILE",
+        help="cell file or shipped cell name (default: paper)",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--repeat", type=int, default=200, help="planner samples per figure")
     p.add_argument("--moves", type=int, default=200, help="relayed moves per configuration")
     p.set_defaults(func=run)

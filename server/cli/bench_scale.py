@@ -33,8 +33,11 @@ def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     p = sub.add_parser(
         "scale",
         help="planner latency growth (arms, voxel, workspace, move) and simulator speed",
+        description="How the planner's admission and feedback latency grow with 2, 4 and 8 "
+        "arms, the voxel size, the workspace volume and the move length, and the lockstep "
+        "simulator's speed (x real time).",
     )
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--repeat", type=int, default=60, help="moves timed per case (default 60)")
     p.add_argument("--sim-seconds", type=float, default=20.0, help="simulated seconds per sim case")
     p.set_defaults(func=run)

@@ -148,7 +148,14 @@ def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         description="Minimum makespan over release times with the paths fixed (waits only "
         "between commands); a scenario FILE, or the paper's Table 3 twice without one.",
     )
-    o.add_argument("file", nargs="?", type=Path, default=None, metavar="FILE")
+    o.add_argument(
+        "file",
+        nargs="?",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="scenario file (docs/scenarios.md; default: Table 3 twice)",
+    )
     o.add_argument(
         "--cell",
         type=cell_argument,
@@ -176,7 +183,7 @@ def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         help="run a scenario file with every method and the oracle",
         description="Run a scenario file (docs/scenarios.md) with every method and the oracle.",
     )
-    r.add_argument("file", type=Path, metavar="FILE")
+    r.add_argument("file", type=Path, metavar="FILE", help="scenario file (docs/scenarios.md)")
     r.add_argument(
         "--step",
         type=_positive,

@@ -66,7 +66,13 @@ def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         help="the paper's Table 3/4 experiment: T1, T2, T3, Q, collisions",
         description="Table 3 run twice with no avoidance, method 1, method 2 and improved methods.",
     )
-    p.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
+    p.add_argument(
+        "--cell",
+        type=cell_argument,
+        default=PAPER_CELL,
+        metavar="FILE",
+        help="cell file or shipped cell name (default: paper)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--charts", type=Path, default=None, metavar="DIR", help="write SVG charts")
     p.set_defaults(func=run)

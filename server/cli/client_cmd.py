@@ -476,6 +476,40 @@ async def act_run(args: argparse.Namespace, s: Settings) -> int:
 # ---------------------------------------------------------------------------------------------
 # Entry points
 
+POSE_METAVAR = "X Y Z ROLL PITCH YAW"
+POSE_VALUES = "x y z in mm, roll pitch yaw in deg, in the workspace frame W"
+
+
+class FixedCount(argparse.Action):
+    """A positional of exactly ``count`` values under one metavar string.
+
+    argparse (3.11) cannot format a tuple metavar of a positional (``--help`` raises
+    ``ValueError``, a missing value ``TypeError``), so the values are taken with ``nargs="*"``
+    and counted here: a wrong count is an argparse error naming what is expected.
+    """
+
+    def __init__(
+        self, option_strings: list[str], dest: str, *, count: int, what: str, **kw: Any
+    ) -> None:
+        super().__init__(option_strings, dest, **kw)
+        self.count = count
+        self.what = what
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        got = list(values or [])
+        if len(got) != self.count:
+            raise argparse.ArgumentError(
+                self,
+                f"expected {self.count} numbers ({self.what}), got {len(got)}",
+            )
+        setattr(namespace, self.dest, got)
+
 
 async def run_action(args: argparse.Namespace) -> int:
     """Run the parsed ``client`` action; returns the exit status (errors are printed)."""
@@ -530,13 +564,24 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.add_argument("--host", default=None, help=f"planner host (default {DEFAULT_HOST})")
     p.add_argument("--port", type=int, default=None, help=f"planner port (default {DEFAULT_PORT})")
     p.add_argument("--arm", default=None, help="the arm to command (or to observe)")
-    p.add_argument("--credential", default=None, help="the arm's credential (or env)")
-    p.add_argument("--observer-credential", default=None, help="observer credential (or env)")
+    p.add_argument(
+        "--credential",
+        default=None,
+        help="the arm's credential (default: $COSPACE_CREDENTIAL, else the --cell file's)",
+    )
+    p.add_argument(
+        "--observer-credential",
+        default=None,
+        help="the observer credential (default: $COSPACE_OBSERVER_CREDENTIAL, else the --cell "
+        "file's)",
+    )
     p.add_argument(
         "--cell",
         type=cell_argument,
         default=None,
-        help="cell file: defaults for address and credentials",
+        metavar="FILE",
+        help="cell file or shipped cell name (paper, ...): the daemon's address and the "
+        "credentials (demo cells)",
     )
     p.add_argument(
         "--timeout", type=float, default=None, help="seconds to wait for done (default: no limit)"
@@ -553,40 +598,78 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         return a
 
     a = motion("move", "PTP move of the tool to (x, y, z) mm, (roll, pitch, yaw) deg in W")
-    a.add_argument("pose", nargs=6, type=float, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"))
+    a.usage = "%(prog)s [-h] [--no-wait] X Y Z ROLL PITCH YAW"
+    a.add_argument(
+        "pose",
+        nargs="*",
+        type=float,
+        action=FixedCount,
+        count=6,
+        what=POSE_VALUES,
+        metavar=POSE_METAVAR,
+        help=f"the tool pose: {POSE_VALUES}; roll = pitch = yaw = 0 points the tool down",
+    )
     a.set_defaults(client_func=act_move)
     a = motion("joint", "PTP move to joint angles (deg)")
     a.add_argument("q", nargs="+", type=float, metavar="Q", help="joint angles in degrees")
     a.set_defaults(client_func=act_joint)
     a = motion("grip", "open or close the gripper")
-    a.add_argument("action", choices=("open", "close"))
+    a.add_argument("action", choices=("open", "close"), help="open or close")
     a.set_defaults(client_func=act_grip)
     a = motion("home", "PTP move to the home configuration")
     a.set_defaults(client_func=act_home)
     a = motion("dwell", "stay in place (queued like a motion)")
-    a.add_argument("seconds", type=float)
+    a.add_argument("seconds", type=float, help="how long, in seconds (0 to 3600)")
     a.set_defaults(client_func=act_dwell)
 
-    a = sub.add_parser("state", help="state, joints (deg), tool pose (mm, deg) of --arm")
+    a = sub.add_parser(
+        "state",
+        help="state, joints (deg), tool pose (mm, deg) of --arm",
+        description="Print --arm's state flags, joint angles (deg), tool pose (mm, deg), base "
+        "offset, manipulator info and active alarms, read as an observer (the observer "
+        "credential).",
+    )
     a.set_defaults(client_func=act_state)
 
     a = sub.add_parser(
-        "status", help="the planner's state (recovering after a restart?), arms, recovered"
+        "status",
+        help="the planner's state (recovering after a restart?), arms, recovered",
+        description="Print the planner daemon's state (starting, recovering, running, "
+        "stopping) and why, every arm's connection and queue, and commands of an earlier run "
+        "reported as daemon_restarted, read as an observer.",
     )
     a.set_defaults(client_func=act_status)
 
-    a = sub.add_parser("watch", help="print events as an observer (all arms without --arm)")
+    a = sub.add_parser(
+        "watch",
+        help="print events as an observer (all arms without --arm)",
+        description="Open an observer session and print every event of --arm (of every arm "
+        "without --arm) as it comes, until --count events, --duration seconds or the daemon "
+        "closes the session.",
+    )
     a.add_argument("--count", type=int, default=None, help="stop after N events")
     a.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     a.add_argument("--no-position", action="store_true", help="hide position events")
     a.set_defaults(client_func=act_watch)
 
-    a = sub.add_parser("run", help="run a JSON or TOML list of commands (see the docs)")
+    a = sub.add_parser(
+        "run",
+        help="run a JSON or TOML list of commands (see the docs)",
+        description="Send the steps of a program file as --arm's application (pipelined) and "
+        "wait until all are done. Each step has one key: move = [x, y, z, roll, pitch, yaw] "
+        '(mm, deg), joint = [q1, ...] (deg), grip = "open" | "close", dwell = SECONDS, home = '
+        'true, or task = "NAME" with its own steps (between taskBegin and taskEnd).',
+    )
     a.add_argument("file", help="program file (.json or .toml)")
     a.set_defaults(client_func=act_run)
 
-    a = sub.add_parser("app", help="run an example application (candy, bin, assembly)")
-    a.add_argument("name", choices=sorted(APPS))
+    a = sub.add_parser(
+        "app",
+        help="run an example application (candy, bin, assembly)",
+        description="Run one of the paper's example applications as --arm's application: "
+        "candy serving, bin picking, or assembly with task flags.",
+    )
+    a.add_argument("name", choices=sorted(APPS), help="which application")
     a.add_argument("--seed", type=int, default=0, help="random seed of orders / parts (0)")
     a.add_argument(
         "--count", type=int, default=None, help="orders (candy 3), parts (bin 4), products (1)"

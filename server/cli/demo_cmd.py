@@ -227,10 +227,26 @@ def run(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``demo``."""
     p = subparsers.add_parser(
-        "demo", help="simulator + daemon + two clients on loopback, Table 3 x2"
+        "demo",
+        help="simulator + daemon + two clients on loopback, Table 3 x2",
+        description="Run the emulated controllers (a child process), the planner daemon and "
+        "two application clients over loopback TCP, the paper's Table 3 commands twice; print "
+        "the completion time, ground-truth collisions and clearance, waiting positions and "
+        "step-asides, and the lockstep run of the same workload.",
     )
-    p.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
-    p.add_argument("--method", choices=METHOD_NAMES, default="allocation")
+    p.add_argument(
+        "--cell",
+        type=cell_argument,
+        default=PAPER_CELL,
+        metavar="FILE",
+        help="cell file or shipped cell name (default: paper)",
+    )
+    p.add_argument(
+        "--method",
+        choices=METHOD_NAMES,
+        default="allocation",
+        help="release method (default allocation)",
+    )
     p.add_argument(
         "--speed", type=float, default=5.0, help="simulator speed, x real time (default 5)"
     )
@@ -241,5 +257,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         action="store_false",
         help="skip the lockstep comparison run",
     )
-    p.add_argument("--verbose", action="store_true")
+    p.add_argument(
+        "--verbose", action="store_true", help="log at info level (default: warnings only)"
+    )
     p.set_defaults(func=run)

@@ -79,9 +79,23 @@ def run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``serve``."""
-    p = subparsers.add_parser("serve", help="run the planner daemon for a cell")
-    p.add_argument("--cell", type=cell_argument, required=True, metavar="FILE")
-    p.add_argument("--method", choices=METHOD_NAMES, default=None, help="default: the cell's")
+    p = subparsers.add_parser(
+        "serve",
+        help="run the planner daemon for a cell",
+        description="Run the planner daemon: listen for applications and observers (MLI JSON "
+        "lines, docs/protocol.md), connect to every arm's controller, and release each "
+        "application's commands when they cannot collide. Stops in tiers on SIGINT/SIGTERM.",
+    )
+    p.add_argument(
+        "--cell",
+        type=cell_argument,
+        required=True,
+        metavar="FILE",
+        help="cell file or shipped cell name (paper, three_arms, four_arms, ur_pair)",
+    )
+    p.add_argument(
+        "--method", choices=METHOD_NAMES, default=None, help="release method (default: the cell's)"
+    )
     p.add_argument("--host", default=None, help="listen address (default: the cell's, loopback)")
     p.add_argument("--port", type=int, default=None, help="listen port (default: the cell's)")
     p.add_argument(
@@ -111,6 +125,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         metavar="ARM=HOST:PORT",
         help="controller endpoint of one arm (repeatable; default: the cell's arms.controller)",
     )
-    p.add_argument("--log-format", choices=("text", "json"), default="text")
-    p.add_argument("--log-level", default="info")
+    p.add_argument(
+        "--log-format",
+        choices=("text", "json"),
+        default="text",
+        help="log lines on stderr as text or as JSON objects (default text)",
+    )
+    p.add_argument("--log-level", default="info", help="debug, info, warning, error (default info)")
     p.set_defaults(func=run)

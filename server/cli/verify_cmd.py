@@ -126,13 +126,40 @@ def run_tcp(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``verify random``."""
-    p = subparsers.add_parser("verify", help="randomised ground-truth verification")
+    p = subparsers.add_parser(
+        "verify",
+        help="randomised ground-truth verification",
+        description="Check the planner against ground truth: random command streams (random), "
+        "feedback-link faults in the lockstep simulator (faults), faults over loopback TCP "
+        "with real processes (tcp).",
+    )
     sub = p.add_subparsers(dest="verify_command", required=True, metavar="KIND")
-    r = sub.add_parser("random", help="random command streams in the lockstep simulator")
-    r.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
-    r.add_argument("--scenarios", type=int, default=100, metavar="N")
-    r.add_argument("--seed", type=int, default=1, metavar="S")
-    r.add_argument("--method", choices=METHOD_NAMES, default="allocation")
+    r = sub.add_parser(
+        "random",
+        help="random command streams in the lockstep simulator",
+        description="Random reachable command streams per scenario seed in the lockstep "
+        "simulator with MuJoCo ground truth, the planner's invariants checked after every "
+        "sampling step: collisions, invariant violations, stalls, failed commands.",
+    )
+    r.add_argument(
+        "--cell",
+        type=cell_argument,
+        default=PAPER_CELL,
+        metavar="FILE",
+        help="cell file or shipped cell name (default: paper)",
+    )
+    r.add_argument(
+        "--scenarios", type=int, default=100, metavar="N", help="scenarios to run (default 100)"
+    )
+    r.add_argument(
+        "--seed", type=int, default=1, metavar="S", help="seed of the first scenario (default 1)"
+    )
+    r.add_argument(
+        "--method",
+        choices=METHOD_NAMES,
+        default="allocation",
+        help="release method (default allocation)",
+    )
     r.add_argument("--no-avoidance", action="store_true", help="run without the planner")
     r.add_argument(
         "--jobs",
@@ -143,17 +170,45 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     r.add_argument("--json", action="store_true", help="print one JSON object")
     r.set_defaults(func=run)
-    f = sub.add_parser("faults", help="random scenarios under feedback-link faults (the matrix)")
-    f.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
+    f = sub.add_parser(
+        "faults",
+        help="random scenarios under feedback-link faults (the matrix)",
+        description="The fault matrix in the lockstep simulator: feedback delay, drop, freeze, "
+        "reorder, duplicate, and controllers off the modelled path (docs/faults.md).",
+    )
+    f.add_argument(
+        "--cell",
+        type=cell_argument,
+        default=PAPER_CELL,
+        metavar="FILE",
+        help="cell file or shipped cell name (default: paper)",
+    )
     f.add_argument("--runs", type=int, default=5, metavar="N", help="runs per fault")
-    f.add_argument("--seed", type=int, default=1, metavar="S")
-    f.add_argument("--method", choices=METHOD_NAMES, default="allocation")
+    f.add_argument(
+        "--seed", type=int, default=1, metavar="S", help="seed of the first run (default 1)"
+    )
+    f.add_argument(
+        "--method",
+        choices=METHOD_NAMES,
+        default="allocation",
+        help="release method (default allocation)",
+    )
     f.add_argument("--json", action="store_true", help="print a JSON list of rows")
     f.set_defaults(func=run_faults)
     t = sub.add_parser(
-        "tcp", help="link cut, app disconnect and daemon SIGKILL over loopback TCP (the matrix)"
+        "tcp",
+        help="link cut, app disconnect and daemon SIGKILL over loopback TCP (the matrix)",
+        description="The fault matrix over loopback TCP with `cospace sim` and `cospace serve` "
+        "as processes: controller link cut, application disconnect, daemon SIGKILL and restart "
+        "(docs/faults.md).",
     )
-    t.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
+    t.add_argument(
+        "--cell",
+        type=cell_argument,
+        default=PAPER_CELL,
+        metavar="FILE",
+        help="cell file or shipped cell name (default: paper)",
+    )
     t.add_argument("--runs", type=int, default=3, metavar="N", help="runs per fault")
     t.add_argument(
         "--speed",
