@@ -146,7 +146,15 @@ def to_command(
     if isinstance(req, m.MovePTPCartesianRel):
         if current_X_WT is None:
             raise LocalProtocolError("movePTPCartesianRel needs current_X_WT")
-        X = np.asarray(current_X_WT, dtype=np.float64) @ carpos_to_X(req.carPoint)
+        with np.errstate(over="ignore", invalid="ignore"):
+            X = np.asarray(current_X_WT, dtype=np.float64) @ carpos_to_X(req.carPoint)
+        if not np.all(np.isfinite(X)):
+            return ProtocolError(
+                ReturnId.VALUE_ERR,
+                "the target (current pose times carPos) overflows: not a finite pose",
+                field="carPoint.carPos",
+                re=req.id,
+            )
         return cmds.PtpMove(id=cid, X_WT=X, label=name)
     if isinstance(req, m.MovePTPJointRel):
         if current_q is None:

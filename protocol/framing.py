@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import re
 from collections.abc import Callable
 from typing import Any, TypeVar
@@ -33,6 +34,7 @@ from cospace.protocol.errors import LineTooLong, LocalProtocolError, ProtocolErr
 from cospace.protocol.limits import (
     MAX_DEPTH,
     MAX_ID,
+    MAX_INT_DIGITS,
     MAX_ITEMS,
     MAX_LINE,
     MAX_SAFE_INT,
@@ -207,20 +209,43 @@ def _depth(text: str) -> int:
     return best
 
 
-def _oversized(x: object, path: str = "") -> str | None:
-    """Path of the first array or object with more than ``MAX_ITEMS`` entries, else None."""
+class _LongInteger:
+    """An integer literal of more than ``MAX_INT_DIGITS`` digits, kept unconverted (Python
+    refuses to build integers over 4300 digits, and a long one costs quadratic time)."""
+
+    __slots__ = ("digits",)
+
+    def __init__(self, digits: int) -> None:
+        self.digits = digits
+
+
+def _integer(text: str) -> int | _LongInteger:
+    digits = len(text) - (text[0] == "-")
+    if digits > MAX_INT_DIGITS:
+        return _LongInteger(digits)
+    return int(text)
+
+
+def _first_bad_entry(x: object, path: str = "") -> tuple[str, str] | None:
+    """``(path, reason)`` of the first array or object with more than ``MAX_ITEMS`` entries, or
+    the first integer literal longer than ``MAX_INT_DIGITS`` digits; None when there is none."""
+    if isinstance(x, _LongInteger):
+        return path, (
+            f"a {x.digits}-digit integer: integers are limited to {MAX_INT_DIGITS} digits "
+            "(ids and sequence numbers to ±(2^53 − 1))"
+        )
     if isinstance(x, list):
         if len(x) > MAX_ITEMS:
-            return path
+            return path, f"more than {MAX_ITEMS} entries"
         for i, item in enumerate(x):
-            found = _oversized(item, f"{path}[{i}]")
+            found = _first_bad_entry(item, f"{path}[{i}]")
             if found is not None:
                 return found
     elif isinstance(x, dict):
         if len(x) > MAX_ITEMS:
-            return path
+            return path, f"more than {MAX_ITEMS} entries"
         for k, item in x.items():
-            found = _oversized(item, f"{path}.{k}" if path else str(k))
+            found = _first_bad_entry(item, f"{path}.{k}" if path else str(k))
             if found is not None:
                 return found
     return None
@@ -231,7 +256,8 @@ def parse_line(line: bytes | str, max_line: int = MAX_LINE) -> dict[str, Any] | 
 
     Checks, in order: size (``line_too_long``, fatal), UTF-8, nesting depth (``MAX_DEPTH``),
     JSON syntax, duplicate keys, that the top level is an object, and that no array or object
-    has more than ``MAX_ITEMS`` entries (so validation stays cheap).  NaN and infinities are
+    has more than ``MAX_ITEMS`` entries (so validation stays cheap) and no integer literal more
+    than ``MAX_INT_DIGITS`` digits (``VALUE_ERR`` naming the field).  NaN and infinities are
     let through as floats for the model validation to reject with the field's name.
     """
     size = len(line) if isinstance(line, bytes) else len(line.encode("utf-8", "surrogatepass"))
@@ -252,26 +278,26 @@ def parse_line(line: bytes | str, max_line: int = MAX_LINE) -> dict[str, Any] | 
             ReturnId.BAD_REQUEST, f"JSON nested {depth} levels deep; the limit is {MAX_DEPTH}"
         )
     try:
-        obj = json.loads(text, parse_constant=_constant, object_pairs_hook=_pairs)
+        obj = json.loads(
+            text, parse_constant=_constant, parse_int=_integer, object_pairs_hook=_pairs
+        )
     except _DuplicateKey as err:
         return ProtocolError(ReturnId.BAD_REQUEST, "duplicate key", field=err.key)
     except json.JSONDecodeError as err:
         return ProtocolError(
             ReturnId.BAD_REQUEST, f"malformed JSON: {err.msg} at column {err.colno}"
         )
-    except (ValueError, RecursionError) as err:  # e.g. an integer with > 4300 digits
+    except (ValueError, RecursionError) as err:  # not expected: long integers are kept aside
         return ProtocolError(ReturnId.BAD_REQUEST, f"malformed JSON: {err}")
     if not isinstance(obj, dict):
         return ProtocolError(
             ReturnId.BAD_REQUEST, f"a message is a JSON object, not {_json_type(obj)}"
         )
-    big = _oversized(obj)
-    if big is not None:
+    bad = _first_bad_entry(obj)
+    if bad is not None:
+        where, why = bad
         return ProtocolError(
-            ReturnId.VALUE_ERR,
-            f"more than {MAX_ITEMS} entries",
-            field=big or None,
-            re=_request_id(obj, "id"),
+            ReturnId.VALUE_ERR, why, field=where or None, re=_request_id(obj, "id")
         )
     return obj
 
@@ -326,8 +352,14 @@ def _path(loc: tuple[int | str, ...], skip_first: bool) -> str:
 
 def _from_validation(err: ValidationError, re_: RequestId | None, tagged: bool) -> ProtocolError:
     errors = err.errors(include_url=False)
-    first = errors[0]
-    field = _path(tuple(first["loc"]), skip_first=tagged)
+    paths = [_path(tuple(e["loc"]), skip_first=tagged) for e in errors]
+    field = paths[0]
+    # A union (e.g. a number or a string) reports one error per member at the same field: they
+    # are one error; the member of the value's own type says what is wrong with it (a string
+    # too long rather than "not an integer").
+    same = [e for e, p in zip(errors, paths, strict=True) if p == field]
+    first = next((e for e in same if not e["type"].endswith("_type")), same[0])
+    more = len(set(paths)) - 1
     ctx = first.get("ctx") or {}
     cause = ctx.get("error")
     if isinstance(cause, FieldValueError):
@@ -344,8 +376,8 @@ def _from_validation(err: ValidationError, re_: RequestId | None, tagged: bool) 
         reason = msg
         if first["type"].endswith("_type") or first["type"] in ("literal_error", "enum"):
             reason = f"{msg} (got {_json_type(first.get('input'))})"
-    if len(errors) > 1:
-        reason += f" (and {len(errors) - 1} more error{'s' if len(errors) > 2 else ''})"
+    if more:
+        reason += f" (and {more} more field{'s' if more > 1 else ''} in error)"
     return ProtocolError(ReturnId.VALUE_ERR, reason, field=field or None, re=re_)
 
 
@@ -369,14 +401,58 @@ def _check_version(obj: dict[str, Any], re_: RequestId | None) -> ProtocolError 
     if "v" not in obj:
         return ProtocolError(ReturnId.VALUE_ERR, "missing protocol version", field="v", re=re_)
     v = obj["v"]
-    if isinstance(v, bool) or not isinstance(v, int) or v not in SUPPORTED_VERSIONS:
+    speaks = ", ".join(str(n) for n in sorted(SUPPORTED_VERSIONS))
+    if isinstance(v, bool) or not isinstance(v, int):
+        what = _NON_INTEGER if isinstance(v, float) else _json_type(v)
         return ProtocolError(
             ReturnId.UNSUPPORTED_VERSION,
-            f"unsupported protocol version {v!r}; this peer speaks {sorted(SUPPORTED_VERSIONS)}",
+            f"the protocol version is an integer, not {what}; this peer speaks {speaks}",
+            field="v",
+            re=re_,
+        )
+    if v not in SUPPORTED_VERSIONS:
+        return ProtocolError(
+            ReturnId.UNSUPPORTED_VERSION,
+            f"protocol version {v} is not spoken here; this peer speaks {speaks}",
             field="v",
             re=re_,
         )
     return None
+
+
+_NON_INTEGER = "a number with a decimal point or an exponent"
+
+
+def _id_problem(x: object) -> str | None:
+    """Why ``x`` cannot be a request id (None when it can)."""
+    if isinstance(x, bool) or not isinstance(x, int | str):
+        if isinstance(x, float):
+            return _NON_INTEGER if math.isfinite(x) else "an infinite number"
+        return _json_type(x)
+    if isinstance(x, int):
+        return None if -MAX_SAFE_INT <= x <= MAX_SAFE_INT else "an integer beyond ±(2^53 − 1)"
+    if not x:
+        return "an empty string"
+    if len(x) > MAX_ID:
+        return f"a string of {len(x)} characters"
+    if not x.isprintable():
+        return "a string with a non-printable character"
+    return None
+
+
+def _check_id(obj: dict[str, Any]) -> ProtocolError | None:
+    """A request's ``id`` that is there but unusable: the reply cannot echo it (``re: null``)."""
+    if "id" not in obj:
+        return None  # validation says "missing field"
+    problem = _id_problem(obj["id"])
+    if problem is None:
+        return None
+    return ProtocolError(
+        ReturnId.VALUE_ERR,
+        f"a request id is an integer within ±(2^53 − 1) or a printable string of 1 to {MAX_ID} "
+        f"characters, not {problem}; this reply cannot name the request (re: null)",
+        field="id",
+    )
 
 
 def _check_tag(
@@ -428,7 +504,7 @@ def _decoder(
 
 
 def _route_request(obj: dict[str, Any], re_: RequestId | None) -> Request | ProtocolError:
-    bad = _check_tag(obj, "op", REQUEST_TYPES, "op", re_)
+    bad = _check_tag(obj, "op", REQUEST_TYPES, "op", re_) or _check_id(obj)
     if bad is not None:
         return bad
     try:

@@ -51,6 +51,11 @@ MAX_DWELL_S = 3600.0
 MAX_SAFE_INT = 2**53 - 1
 """Largest integer a JSON peer written in JavaScript represents exactly (ids, sequence numbers)."""
 
+MAX_INT_DIGITS = 20
+"""Digits of an integer literal.  No field takes an integer beyond ``MAX_SAFE_INT`` (16 digits),
+and a float field given as an integer is in m, rad or s: 20 digits leave room for any real value
+while the parser never builds (or prints) a number thousands of digits long."""
+
 ROTATION_TOL = 1e-6
 """Tolerance on ``|R^T R - I|`` (max entry) and ``|det R - 1|`` of a pose's rotation part: float64
 rotations computed from angles are good to ~1e-15; 1e-6 accepts values printed with 7+ digits."""

@@ -69,6 +69,11 @@ EXIT_CONNECTION = 4
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 7100
 CLIENT_NAME = "cospace-cli/0.1"
+CREDENTIAL_HINT = (
+    "hint: an application's credential comes from --credential, else $COSPACE_CREDENTIAL, else "
+    "the --cell file; an observer's (state, status, watch) from --observer-credential, else "
+    "$COSPACE_OBSERVER_CREDENTIAL, else the --cell file"
+)
 
 
 class InputError(ValueError):
@@ -522,6 +527,8 @@ async def run_action(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     except CommandRefused as err:
         print(f"error: {err}", file=sys.stderr)
+        if err.op == "hello" and err.code == "unauthorized":
+            print(CREDENTIAL_HINT, file=sys.stderr)
         return EXIT_REFUSED
     except CommandFailed as err:
         print(f"error: {err}", file=sys.stderr)

@@ -151,6 +151,29 @@ class CellModel:
                 return a.index
         raise KeyError(name)
 
+    def reach_box(self, arm: int) -> tuple[FloatArray, FloatArray]:
+        """The box (lo, hi), in W (m), of every tool position ``arm`` can reach: its base
+        position plus and minus its tool reach (:attr:`ArmKinematics.tool_reach`).  Every tool
+        target the planner accepts for the arm lies inside (``getSoftLimitCartesian``);
+        points inside may still be unreachable (IK, joint limits) or out of workspace (EWS)."""
+        kin = self.arms[arm].kin
+        base = kin.X_WB[:3, 3]
+        return base - kin.tool_reach, base + kin.tool_reach
+
+    def outside_reach(self, arm: int, p: FloatArray) -> str | None:
+        """Why tool position ``p`` (3,), W, m, is beyond ``arm``'s reach box, or None."""
+        lo, hi = self.reach_box(arm)
+        if bool(np.all((p >= lo) & (p <= hi))):
+            return None
+        where = ", ".join(f"{p[i]:.6g}" for i in range(3))
+        box = ", ".join(
+            f"{axis} {lo[i]:.3f} to {hi[i]:.3f}" for i, axis in enumerate(("x", "y", "z"))
+        )
+        return (
+            f"unreachable: target ({where}) m is beyond the reach of {self.arms[arm].name}: its "
+            f"tool stays within {box} m of W (getSoftLimitCartesian)"
+        )
+
     def common_only(self, elements: IntArray) -> IntArray:
         """The subset of ``elements`` that belongs to the common workspace."""
         if self.derived:

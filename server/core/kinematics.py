@@ -60,6 +60,19 @@ controller; ~13 MB for 28 spheres)."""
 IK_DAMPING = 1e-6
 
 
+def _tool_reach(model: pin.Model, tool_frame_id: int) -> float:
+    """See :attr:`ArmKinematics.tool_reach`."""
+    frame = model.frames[tool_frame_id]
+    length = float(np.linalg.norm(frame.placement.translation))
+    j = int(frame.parentJoint)
+    while j > 0:
+        if not model.joints[j].shortname().startswith(("JointModelR", "JointModelRevolute")):
+            return float("inf")
+        length += float(np.linalg.norm(model.jointPlacements[j].translation))
+        j = int(model.parents[j])
+    return length
+
+
 @dataclass(frozen=True)
 class IkResult:
     """Outcome of an IK query: ``q`` (rad) when reachable, else ``None`` with ``reason``."""
@@ -122,6 +135,11 @@ class ArmKinematics:
         )
         """Closed-form IK when the arm has a spherical wrist (HP3J, UPJ), else None (UR)."""
         self._R_BW = self.X_WB[:3, :3].T.copy()
+        self.tool_reach: float = _tool_reach(self.model, self.tool_frame_id)
+        """Upper bound (m) of the tool frame's distance from the base origin in any
+        configuration: the sum of the link offsets from the base to the tool (triangle
+        inequality; revolute joints keep their origins' distances).  ``inf`` for an arm with a
+        joint of another kind (a prismatic joint's travel is not in its placement)."""
 
     # ----------------------------------------------------------------- forward
     @property

@@ -297,6 +297,11 @@ class Planner:
             out.append(Notify(arm, Done(rec.inflight_for)))
         else:
             rec.head_sweep = None  # the arm moved: re-plan the head from here
+            if rec.inflight_for == cmd.id:
+                # a planner motion serving no command of the application (an idle arm's
+                # step-aside): it was announced as Started under its own id, so it ends under
+                # it; one serving a command (a WP, a waiting arm's step-aside) ends with it
+                out.append(Notify(arm, Done(cmd.id)))
         out.extend(self._dispatch(now))
         return out
 
@@ -517,6 +522,9 @@ class Planner:
         # np.allclose(R.T @ R, I, atol=1e-6) and det R > 0, without their call overhead
         if not bool((np.abs(R.T @ R - _EYE3) <= _ORTHO_TOL).all()) or _det3(R) < 0:
             return "bad_command", "X_WT rotation is not orthonormal"
+        beyond = self.cell.outside_reach(rec.index, X[:3, 3])
+        if beyond is not None:  # before IK: a target 1e308 m away would only overflow there
+            return "unreachable", beyond
         seed = rec.last_q_target if rec.last_q_target is not None else rec.q
         if seed is None:
             seed = self.cell.arms[rec.index].home_q

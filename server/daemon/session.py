@@ -270,12 +270,10 @@ class ClientSession:
             assert req.arm is not None
             secret = net.credentials.get(req.arm)
             if secret is not None and not _same(secret, req.credential):
-                log.warning("hello refused for %s from %s: wrong credential", req.arm, self.peer)
+                why = _credential_refusal(req.credential, f"{req.arm}'s application")
+                log.warning("hello refused for %s from %s: %s", req.arm, self.peer, why)
                 self._hello_refused(
-                    req,
-                    m.Reply.fail(
-                        req.id, ReturnId.UNAUTHORIZED, "wrong credential", field="credential"
-                    ),
+                    req, m.Reply.fail(req.id, ReturnId.UNAUTHORIZED, why, field="credential")
                 )
                 return
             owner = d.owners.get(req.arm)
@@ -296,11 +294,9 @@ class ClientSession:
         else:
             secret = net.observer_credential
             if secret is not None and not _same(secret, req.credential):
+                why = _credential_refusal(req.credential, "an observer")
                 self._hello_refused(
-                    req,
-                    m.Reply.fail(
-                        req.id, ReturnId.UNAUTHORIZED, "wrong credential", field="credential"
-                    ),
+                    req, m.Reply.fail(req.id, ReturnId.UNAUTHORIZED, why, field="credential")
                 )
                 return
         self.role = req.role
@@ -495,7 +491,8 @@ class ClientSession:
             self.send(m.Reply.ok(req.id, softLimit=limits))
             return
         if isinstance(req, m.GetSoftLimitCartesian):
-            lo, hi = d.cell.grid.lo, d.cell.grid.hi
+            # the arm's own limits: the box of its tool's reach (targets outside are refused)
+            lo, hi = d.cell.reach_box(a.index)
             lim = [m.LimitValue(upper=float(hi[i]), lower=float(lo[i])) for i in range(3)]
             self.send(m.Reply.ok(req.id, xLimit=lim[0], yLimit=lim[1], zLimit=lim[2]))
             return
@@ -534,6 +531,13 @@ def _target_field(req: m.RequestBase, cmd: Command, kin: Any) -> str | None:
         if not kin.q_lower[j] <= q[j] <= kin.q_upper[j]:
             return f"jointPoints[{j}]"
     return "jointPoints"
+
+
+def _credential_refusal(given: str | None, who: str) -> str:
+    """Why a ``hello`` is refused for its credential: none was given, or it is wrong."""
+    if given is None:
+        return f"no credential given: {who} needs the cell's credential"
+    return "wrong credential"
 
 
 def _same(secret: str, given: str | None) -> bool:

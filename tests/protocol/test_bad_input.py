@@ -195,8 +195,11 @@ def test_deep_nesting_bounded() -> None:
 
 
 def test_huge_integer() -> None:
+    # valid JSON, a value out of range: VALUE_ERR naming the field (was bad_request, with
+    # Python's own sys.set_int_max_str_digits advice as the reason; issue 13)
     e = err('{"v":1,"id":' + "9" * 5000 + ',"op":"getState"}')
-    assert e.rc == ReturnId.BAD_REQUEST
+    assert (e.rc, e.field) == (ReturnId.VALUE_ERR, "id")
+    assert "5000-digit integer" in e.reason and "set_int_max_str_digits" not in e.reason
 
 
 @pytest.mark.parametrize(
@@ -260,3 +263,81 @@ def test_huge_key_names_still_give_a_valid_reply() -> None:
     reply = e.reply()
     assert reply.error is not None and reply.error.field is not None
     assert len(encode(reply)) < 2000
+
+
+# --- error texts that help (issue 13): the field and the reason, never Python's internals
+
+
+@pytest.mark.parametrize(
+    ("line", "field"),
+    [
+        ('{"v":1,"id":7,"op":"dwell","seconds":' + "9" * 5000 + "}", "seconds"),
+        ('{"v":1,"id":7,"op":"dwell","seconds":' + "9" * 400 + "}", "seconds"),
+        ('{"v":1,"id":7,"op":"movePTPJointAbs","jointPoints":[0,-' + "1" * 30 + "]}", None),
+        ('{"v":' + "1" * 2000 + ',"id":7,"op":"getState"}', "v"),
+    ],
+)
+def test_a_long_integer_names_its_field_and_the_digit_limit(line: str, field: str | None) -> None:
+    e = err(line)
+    assert e.rc == ReturnId.VALUE_ERR
+    assert e.field == (field or "jointPoints[1]")
+    assert e.re == 7
+    assert "-digit integer: integers are limited to 20 digits" in e.reason
+    assert "sys." not in e.reason and len(e.reason) < 200
+
+
+def test_twenty_digit_integers_are_still_numbers() -> None:
+    e = err(req(op="dwell", seconds=10**19))
+    assert (e.field, e.rc) == ("seconds", ReturnId.VALUE_ERR)
+    assert "less than or equal to 3600" in e.reason
+
+
+@pytest.mark.parametrize(
+    ("v", "what"),
+    [
+        (True, "a boolean"),
+        ("1", "a string"),
+        (1.0, "a number with a decimal point or an exponent"),
+        (None, "null"),
+    ],
+)
+def test_a_version_of_the_wrong_type_says_so(v: object, what: str) -> None:
+    e = err(json.dumps({"v": v, "id": 7, "op": "getState"}))
+    assert (e.rc, e.field, e.re) == (ReturnId.UNSUPPORTED_VERSION, "v", 7)
+    assert f"the protocol version is an integer, not {what}; this peer speaks 1" == e.reason
+    assert "True" not in e.reason
+
+
+def test_an_unknown_version_names_it() -> None:
+    e = err(json.dumps({"v": 2, "id": 7, "op": "getState"}))
+    assert e.reason == "protocol version 2 is not spoken here; this peer speaks 1"
+
+
+@pytest.mark.parametrize(
+    ("rid", "what"),
+    [
+        ("", "an empty string"),
+        ("x" * 200, "a string of 200 characters"),
+        ("a\u0001", "a string with a non-printable character"),
+        (True, "a boolean"),
+        (1.5, "a number with a decimal point or an exponent"),
+        (2**60, "an integer beyond ±(2^53 − 1)"),
+        (None, "null"),
+        ([1], "an array"),
+    ],
+)
+def test_an_unusable_id_says_why_and_that_the_reply_cannot_name_it(rid: object, what: str) -> None:
+    e = err(json.dumps({"v": 1, "id": rid, "op": "getState"}))
+    assert (e.rc, e.field, e.re) == (ReturnId.VALUE_ERR, "id", None)
+    assert f"not {what};" in e.reason
+    assert "re: null" in e.reason
+    assert "more error" not in e.reason
+
+
+def test_a_union_field_reports_one_error_for_its_own_type() -> None:
+    e = err(req(op="hello", role="application", arm="arm1", credential="x" * 2000))
+    assert e.field == "credential"
+    assert "more" not in e.reason
+    e = err(req(op="movePTPJointAbs", jointPoints=[0, "x", 0, 0, 0, "y"]))
+    assert e.field == "jointPoints[1]"
+    assert e.reason.endswith("(and 1 more field in error)")

@@ -17,6 +17,7 @@ from cospace.server.core.events import (
     Fault,
     Rejected,
     Release,
+    Started,
     StateChanged,
     TaskDone,
     Waiting,
@@ -251,6 +252,45 @@ def test_deadlock_with_idle_arm_is_resolved_by_step_aside(paper_cell) -> None:  
     assert ic.invariant_failures == []
 
 
+def _unended_starts(events: list[object]) -> list[str]:
+    """Ids of Started events with no Done or Failed of the same id after them."""
+    open_ids: list[str] = []
+    for e in events:
+        if isinstance(e, Started) and e.cmd_id not in open_ids:
+            open_ids.append(e.cmd_id)
+        elif isinstance(e, Done | Failed) and e.cmd_id in open_ids:
+            open_ids.remove(e.cmd_id)
+    return open_ids
+
+
+def test_an_idle_arms_step_aside_ends_with_done_under_the_id_it_started(paper_cell) -> None:  # type: ignore[no-untyped-def]
+    """Every motion an application is told started ends with an event it can match: the
+    idle arm's step-aside serves none of its commands, so it is done under its own id."""
+    p, ic = _park_arm2_in_arm1s_way(paper_cell)
+    ic.run(t_max=60.0)
+    assert p.stats.step_asides >= 1
+    events = ic.notices("arm2")
+    asides = [e for e in events if isinstance(e, Started) and e.origin == "step_aside"]
+    assert asides, "arm2 should have stepped aside"
+    for st in asides:
+        assert st.cmd_id == st.controller_cmd_id and st.cmd_id.startswith("arm2:step_aside")
+        done = [e for e in events if isinstance(e, Done) and e.cmd_id == st.cmd_id]
+        assert len(done) == 1, f"{st.cmd_id} started and never ended"
+    assert _unended_starts(events) == []
+    assert _unended_starts(ic.notices("arm1")) == []
+
+
+def test_a_waiting_position_ends_with_its_command_not_on_its_own(paper_cell) -> None:  # type: ignore[no-untyped-def]
+    """A planner move that serves a command (a WP) is not reported done by itself: the
+    command's one Done comes when the command's own motion ends."""
+    _p, ic = _park_arm2_in_arm1s_way(paper_cell)
+    ic.run(t_max=60.0)
+    events = ic.notices("arm1")
+    wp = [e for e in events if isinstance(e, Started) and e.origin == "wp"]
+    assert wp and all(e.cmd_id == "a" for e in wp)
+    assert [e.cmd_id for e in events if isinstance(e, Done)] == ["a"]
+
+
 def test_deadlock_of_two_waiting_arms_is_resolved(paper_cell) -> None:  # type: ignore[no-untyped-def]
     """Both arms park in the middle, then each wants the other's place."""
     p = Planner(paper_cell, Allocation())
@@ -430,3 +470,36 @@ def test_an_unresolved_deadlock_fails_the_waiting_command_after_the_bound(  # ty
     assert "after" in ic.completed["arm1"], "the next command runs"
     assert p.stats.deadlock_failures == 1
     assert ic.invariant_failures == []
+
+
+@pytest.mark.parametrize("x", [1e308, -1e308, 2.5])
+def test_a_target_beyond_reach_is_refused_by_name_before_ik(paper_cell, x) -> None:  # type: ignore[no-untyped-def]
+    """A finite but absurd coordinate is refused naming the arm's reach (what
+    ``getSoftLimitCartesian`` answers), not as an IK residual of NaN, and warns about nothing."""
+    import warnings
+
+    p = started_planner(paper_cell, Allocation())
+    X = tool_pose_mm_deg(*C11)
+    X[0, 3] = x
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a numpy overflow warning fails the test
+        e = rejection(p, p.submit("arm1", PtpMove("far", X_WT=X), 0.0))
+    assert e.code == "unreachable"
+    assert "beyond the reach of arm1" in e.reason and "getSoftLimitCartesian" in e.reason
+    assert "nan" not in e.reason.lower()
+
+
+def test_the_reach_box_bounds_every_reachable_tool_position(paper_cell) -> None:  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(5)
+    for arm in paper_cell.arms:
+        lo, hi = paper_cell.reach_box(arm.index)
+        qs = rng.uniform(arm.kin.q_lower, arm.kin.q_upper, size=(300, arm.kin.nq))
+        for q in qs:
+            p_tool = arm.kin.fk(q)[:3, 3]
+            assert np.all(p_tool >= lo) and np.all(p_tool <= hi)
+    # arm1's own side, beyond the common box (y ±0.15 m): inside its box, and accepted
+    lo, hi = paper_cell.reach_box(0)
+    assert lo[1] < -0.45 < hi[1]
+    p = started_planner(paper_cell, Allocation())
+    acts = p.submit("arm1", move("side", (300.0, -450.0, 200.0, 0.0, 0.0, 0.0)), 0.0)
+    assert any(isinstance(e, Accepted) for e in p.events_for(acts, "arm1"))
