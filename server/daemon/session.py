@@ -208,10 +208,7 @@ class ClientSession:
             return
         if op in m.PLANNER_NOT_IMPLEMENTED:
             self._reject(
-                req,
-                m.Reply.fail(
-                    req.id, ReturnId.NOT_IMPLEMENTED, f"{op} is not supported by the planner"
-                ),
+                req, m.Reply.fail(req.id, ReturnId.NOT_IMPLEMENTED, _not_implemented_reason(op))
             )
             return
         owner_only = op in m.MOTION_OPS or op in FORWARDED_OWNER or op == "stop"
@@ -531,6 +528,32 @@ def _target_field(req: m.RequestBase, cmd: Command, kin: Any) -> str | None:
         if not kin.q_lower[j] <= q[j] <= kin.q_upper[j]:
             return f"jointPoints[{j}]"
     return "jointPoints"
+
+
+_PATH_OPS = frozenset(
+    {
+        "moveLinearCartesianAbs",
+        "moveLinearCartesianRel",
+        "moveCircularCartesianAbs",
+        "moveCircularCartesianRel",
+    }
+)
+_MODEL_OPS = frozenset(
+    {"setBaseOffset", "setControlPointOffset", "setSoftLimitCartesian", "setSoftLimitJoint"}
+)
+
+
+def _not_implemented_reason(op: str) -> str:
+    """Why the planner refuses ``op`` (one of ``PLANNER_NOT_IMPLEMENTED``; docs/protocol.md §8)."""
+    if op in _PATH_OPS:
+        why = "its path models, and so its reservations, are PTP only"
+    elif op in _MODEL_OPS:
+        why = "it would change the cell model the planner was built from"
+    elif op == "setHome":
+        why = "home is in the cell file"
+    else:
+        why = "it would change the motion the planner predicts"
+    return f"{op} is not supported by the planner: {why}"
 
 
 def _credential_refusal(given: str | None, who: str) -> str:

@@ -144,3 +144,17 @@ def test_misc() -> None:
     assert planner_cmd_id(5) == "5" and planner_cmd_id("x") == "x"
     p = position_event("arm1", 2.0, np.array(samples.Q6), seq=3)
     assert p.pos == samples.Q6 and p.seq == 3
+
+
+def test_a_relative_move_that_overflows_is_a_value_error_without_a_warning() -> None:
+    import warnings
+
+    X0 = tool_pose_mm_deg(300, -250, 200, 0, 0, 45)  # x and y of the tool both in W's x and y
+    big = np.array([[1, 0, 0, 1.7e308], [0, 1, 0, 1.7e308], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    rel = m.MovePTPCartesianRel(id=3, carPoint=X_to_carpos(big))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        e = to_command(rel, current_X_WT=X0)
+    assert isinstance(e, ProtocolError)
+    assert (e.rc, e.field, e.re) == (ReturnId.VALUE_ERR, "carPoint.carPos", 3)
+    assert "overflows" in e.reason

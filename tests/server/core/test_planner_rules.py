@@ -493,10 +493,14 @@ def test_the_reach_box_bounds_every_reachable_tool_position(paper_cell) -> None:
     rng = np.random.default_rng(5)
     for arm in paper_cell.arms:
         lo, hi = paper_cell.reach_box(arm.index)
-        qs = rng.uniform(arm.kin.q_lower, arm.kin.q_upper, size=(300, arm.kin.nq))
+        qs = rng.uniform(arm.kin.q_lower, arm.kin.q_upper, size=(1000, arm.kin.nq))
+        far = 0.0
         for q in qs:
             p_tool = arm.kin.fk(q)[:3, 3]
             assert np.all(p_tool >= lo) and np.all(p_tool <= hi)
+            far = max(far, float(np.linalg.norm(p_tool - arm.kin.X_WB[:3, 3])))
+        # and it is nearly attained: a far too loose bound would accept what nothing reaches
+        assert far <= arm.kin.tool_reach < far + 0.1
     # arm1's own side, beyond the common box (y ±0.15 m): inside its box, and accepted
     lo, hi = paper_cell.reach_box(0)
     assert lo[1] < -0.45 < hi[1]
