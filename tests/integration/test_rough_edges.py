@@ -9,7 +9,7 @@ import warnings
 import pytest
 
 from cospace.clients.client import CommandRefused
-from cospace.server.cli.client_cmd import CREDENTIAL_HINT, EXIT_REFUSED, amain
+from cospace.server.cli.client_cmd import EXIT_REFUSED, amain
 
 from .conftest import TIMEOUT_S, Rig, is_event
 
@@ -96,6 +96,6 @@ async def test_a_hello_without_a_credential_says_none_was_given(
     err = capsys.readouterr().err
     assert rc == EXIT_REFUSED
     assert "no credential given: an observer needs the cell's credential" in err
-    assert CREDENTIAL_HINT in err and "COSPACE_OBSERVER_CREDENTIAL" in err
+    assert "hint: " in err and "--observer-credential, else $COSPACE_OBSERVER_CREDENTIAL" in err
     with pytest.raises(CommandRefused, match="no credential given"):
         await rig.app("arm2", credential=None)
