@@ -401,8 +401,11 @@ async def test_the_documented_exchanges_are_what_daemon_and_simulator_answer(
                         await asyncio.sleep(0.01)
             peer = await RawPeer.connect(rr.port)
 
-            async def stop_moving() -> None:
-                await asyncio.sleep(0.5)
+            async def stop_moving(rr: Rig = rr) -> None:  # at rest once the session is open
+                async with asyncio.timeout(TIMEOUT_S):
+                    while "arm1" not in rr.d.owners:
+                        await asyncio.sleep(0.01)
+                await asyncio.sleep(0.2)
                 fakes["arm1"].moving = False
 
             mover = asyncio.get_running_loop().create_task(stop_moving())
