@@ -208,10 +208,7 @@ class ClientSession:
             return
         if op in m.PLANNER_NOT_IMPLEMENTED:
             self._reject(
-                req,
-                m.Reply.fail(
-                    req.id, ReturnId.NOT_IMPLEMENTED, f"{op} is not supported by the planner"
-                ),
+                req, m.Reply.fail(req.id, ReturnId.NOT_IMPLEMENTED, _not_implemented_reason(op))
             )
             return
         owner_only = op in m.MOTION_OPS or op in FORWARDED_OWNER or op == "stop"
@@ -270,12 +267,10 @@ class ClientSession:
             assert req.arm is not None
             secret = net.credentials.get(req.arm)
             if secret is not None and not _same(secret, req.credential):
-                log.warning("hello refused for %s from %s: wrong credential", req.arm, self.peer)
+                why = _credential_refusal(req.credential, f"{req.arm}'s application")
+                log.warning("hello refused for %s from %s: %s", req.arm, self.peer, why)
                 self._hello_refused(
-                    req,
-                    m.Reply.fail(
-                        req.id, ReturnId.UNAUTHORIZED, "wrong credential", field="credential"
-                    ),
+                    req, m.Reply.fail(req.id, ReturnId.UNAUTHORIZED, why, field="credential")
                 )
                 return
             owner = d.owners.get(req.arm)
@@ -296,11 +291,9 @@ class ClientSession:
         else:
             secret = net.observer_credential
             if secret is not None and not _same(secret, req.credential):
+                why = _credential_refusal(req.credential, "an observer")
                 self._hello_refused(
-                    req,
-                    m.Reply.fail(
-                        req.id, ReturnId.UNAUTHORIZED, "wrong credential", field="credential"
-                    ),
+                    req, m.Reply.fail(req.id, ReturnId.UNAUTHORIZED, why, field="credential")
                 )
                 return
         self.role = req.role
@@ -495,7 +488,8 @@ class ClientSession:
             self.send(m.Reply.ok(req.id, softLimit=limits))
             return
         if isinstance(req, m.GetSoftLimitCartesian):
-            lo, hi = d.cell.grid.lo, d.cell.grid.hi
+            # the arm's own limits: the box of its tool's reach (targets outside are refused)
+            lo, hi = d.cell.reach_box(a.index)
             lim = [m.LimitValue(upper=float(hi[i]), lower=float(lo[i])) for i in range(3)]
             self.send(m.Reply.ok(req.id, xLimit=lim[0], yLimit=lim[1], zLimit=lim[2]))
             return
@@ -534,6 +528,39 @@ def _target_field(req: m.RequestBase, cmd: Command, kin: Any) -> str | None:
         if not kin.q_lower[j] <= q[j] <= kin.q_upper[j]:
             return f"jointPoints[{j}]"
     return "jointPoints"
+
+
+_PATH_OPS = frozenset(
+    {
+        "moveLinearCartesianAbs",
+        "moveLinearCartesianRel",
+        "moveCircularCartesianAbs",
+        "moveCircularCartesianRel",
+    }
+)
+_MODEL_OPS = frozenset(
+    {"setBaseOffset", "setControlPointOffset", "setSoftLimitCartesian", "setSoftLimitJoint"}
+)
+
+
+def _not_implemented_reason(op: str) -> str:
+    """Why the planner refuses ``op`` (one of ``PLANNER_NOT_IMPLEMENTED``; docs/protocol.md §8)."""
+    if op in _PATH_OPS:
+        why = "its path models, and so its reservations, are PTP only"
+    elif op in _MODEL_OPS:
+        why = "it would change the cell model the planner was built from"
+    elif op == "setHome":
+        why = "home is in the cell file"
+    else:
+        why = "it would change the motion the planner predicts"
+    return f"{op} is not supported by the planner: {why}"
+
+
+def _credential_refusal(given: str | None, who: str) -> str:
+    """Why a ``hello`` is refused for its credential: none was given, or it is wrong."""
+    if given is None:
+        return f"no credential given: {who} needs the cell's credential"
+    return "wrong credential"
 
 
 def _same(secret: str, given: str | None) -> bool:
