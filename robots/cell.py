@@ -150,6 +150,28 @@ class NetworkConfig(_Model):
     tls_cert: str | None = None
     tls_key: str | None = None
     max_connections: Annotated[int, Field(ge=1)] = 64
+    """Sessions that have said ``hello`` (applications and observers) at once.  A ``hello``
+    past it is refused (``rate_limited``, with the reason) and the connection closed.  64: the
+    16 arms a cell may have, each with its application and up to three observers."""
+    max_unauthenticated: Annotated[int, Field(ge=1)] = 32
+    """Connections that have not said ``hello`` yet, counted apart from ``max_connections`` so
+    that strangers cannot crowd out applications.  When one more arrives, the *oldest* of them
+    is closed (a ``closing`` event ``rate_limited`` says why), so idle sockets can delay a
+    newcomer by nothing: a real client says ``hello`` in its first round trip.  32: twice the
+    16 arms a cell may have, every application and an observer per arm connecting at once."""
+    hello_timeout_s: Annotated[float, Field(gt=0)] = 5.0
+    """Wall seconds a connection may take to say ``hello`` before it is closed (a ``closing``
+    event ``unauthorized`` says why).  The client library sends ``hello`` as its first line;
+    on loopback it arrives within a millisecond, over TLS on a LAN (handshake included) within
+    ~0.1 s: 5 s is 50 times that, for a loaded host, and bounds how long a stranger holds one
+    of the ``max_unauthenticated`` slots."""
+    max_pre_hello_requests: Annotated[int, Field(ge=1)] = 2048
+    """Lines a connection may send before its ``hello`` succeeds.  Each is refused cheaply
+    (``unauthorized``, "say hello first": no validation, no audit record); past the budget the
+    connection is closed (a ``closing`` event ``unauthorized``).  2048 leaves a confused client
+    that pipelines a whole read buffer of short requests before reading its first refusal
+    (64 KiB of 32-byte lines) its answers; only a peer that ignores thousands of refusals is
+    closed."""
     max_line_bytes: Annotated[int, Field(ge=256)] = 65536
     max_requests_per_s: Annotated[float, Field(gt=0)] = 200.0
     reconnect_initial_s: Annotated[float, Field(gt=0)] = 0.1

@@ -12,6 +12,13 @@ exponential backoff.  Safety on the link:
   moving (``getState``), so the reservation is rebuilt from a standing position;
 - ``reportDone`` / ``reportFailed`` pass their ``feedbackSeq`` (renumbered like the reports),
   so reports measured before a completion but delivered after it are not used as the position.
+
+Supervision: the link's task never ends but by :meth:`ControllerLink.close`.  An unexpected
+exception in a connection (a bug, or a client write failing in a path the link runs, as once a
+dead observer's socket under uvloop did) is logged with its traceback and treated as a lost
+connection: the planner is told (``link_lost``, releases held) and the link redials.  Should the
+task itself die, its exception is retrieved and logged, the arm is held as lost, and the task is
+started again after ``reconnect_initial_s``.
 """
 
 from __future__ import annotations
@@ -66,18 +73,47 @@ class ControllerLink:
         """The last sequence number passed to the planner."""
         self._closing = False
         self.reports = 0
+        self.restarts = 0
+        """How often the link's task died and was started again (see :meth:`_supervise`)."""
+        self.crashes = 0
+        """Connections ended by an unexpected exception (logged with its traceback)."""
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
         """Start the connect/read loop."""
+        if self._closing:
+            return
         self._task = asyncio.get_running_loop().create_task(self._run(), name=f"link-{self.arm}")
+        self._task.add_done_callback(self._supervise)
+
+    def _supervise(self, task: asyncio.Task[None]) -> None:
+        """The link's task ended: unless closing, retrieve and log why, hold the arm as lost
+        (fail closed: nothing freed, nothing released) and start the task again."""
+        err = None if task.cancelled() else task.exception()  # retrieved: never "unretrieved"
+        if self._closing or task is not self._task:
+            return
+        log.error(
+            "controller link %s task ended (%s): restarting it in %.1f s",
+            self.arm,
+            "cancelled" if err is None else repr(err),
+            self.daemon.config.network.reconnect_initial_s,
+            exc_info=err,
+        )
+        self.restarts += 1
+        try:
+            self._on_lost()
+        except Exception:  # the arm is held by link_lost even if telling a client failed
+            log.exception("controller link %s: reporting the loss failed", self.arm)
+        asyncio.get_running_loop().call_later(
+            self.daemon.config.network.reconnect_initial_s, self.start
+        )
 
     async def close(self) -> None:
         """Close the connection and stop reconnecting."""
         self._closing = True
         if self._task is not None:
             self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
+            with contextlib.suppress(asyncio.CancelledError, Exception):
                 await self._task
         if self._writer is not None:
             self._writer.close()
@@ -102,15 +138,24 @@ class ControllerLink:
                 await asyncio.sleep(delay)
                 delay = min(delay * 2.0, net.reconnect_max_s)
                 continue
-            delay = net.reconnect_initial_s
             first = True
+            crashed = False
             try:
                 await self._session(reader, writer)
             except (ConnectionError, OSError, asyncio.IncompleteReadError) as err:
                 log.warning("controller link %s lost: %s", self.arm, err)
+            except Exception:  # a bug must not end the link for good: lost, redial
+                self.crashes += 1
+                crashed = True
+                log.exception("controller link %s: unexpected error, reconnecting", self.arm)
             finally:
                 writer.close()
                 self._on_lost()
+            if crashed:  # not at once: a fault that repeats at every connection would spin
+                await asyncio.sleep(delay)
+                delay = min(delay * 2.0, net.reconnect_max_s)
+            else:
+                delay = net.reconnect_initial_s
 
     async def _session(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._writer = writer

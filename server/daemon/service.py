@@ -39,6 +39,7 @@ from cospace.server.core.cell_model import CellModel
 from cospace.server.core.events import Action, Notify, PlannerEvent, Release
 from cospace.server.core.methods import make_method
 from cospace.server.core.planner import Planner
+from cospace.server.daemon.admission import Admission
 from cospace.server.daemon.audit import AuditLog
 from cospace.server.daemon.controller_link import ControllerLink
 from cospace.server.daemon.journal import CommandJournal
@@ -128,6 +129,8 @@ class PlannerDaemon:
             config.timing.stale_feedback_s, MIN_STALE_WALL_S * time_scale
         )
         self.sessions: set[ClientSession] = set()
+        self.admission = Admission(self)
+        """Budgets of connections before and after hello (``server/daemon/admission.py``)."""
         self.owners: dict[str, ClientSession] = {}
         self.request_ids: dict[str, dict[str, m.RequestId]] = defaultdict(dict)
         """Per arm: planner command id -> the wire id the application used."""
@@ -168,16 +171,15 @@ class PlannerDaemon:
             ssl_ctx.load_cert_chain(net.tls_cert, net.tls_key)
 
         async def on_client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-            if not self.accepting or len(self.sessions) >= net.max_connections:
-                writer.close()
-                return
             session = ClientSession(self, reader, writer)
             self.sessions.add(session)
             self.audit("session_open", session)
             try:
-                await session.run()
+                if self.admission.admit(session):  # else told why and closed
+                    await session.run()
             finally:
                 self.sessions.discard(session)
+                self.admission.left(session)
                 self.session_closed(session)
                 self.audit("session_closed", session)
 

@@ -1,6 +1,8 @@
 """One connection of an application or observer to the daemon.
 
-A session must open with ``hello`` (role, arm, credential).  An ``application`` owns its arm
+A session must open with ``hello`` (role, arm, credential), within the budgets and deadline of
+:mod:`cospace.server.daemon.admission`; before it, every other line is refused cheaply (parsed
+for its id only, answered from a cached template, not audited).  An ``application`` owns its arm
 (one at a time: a second one is refused with ``not_owner``) and may queue commands; an
 ``observer`` reads state and receives events only.  Every bad line gets a typed error reply and
 the session stays usable, except an over-long line, which closes it.  Requests are rate-limited
@@ -13,12 +15,14 @@ from __future__ import annotations
 import asyncio
 import hmac
 import itertools
+import json
 import logging
 import time
 from typing import TYPE_CHECKING, Any
 
 from cospace.protocol import messages as m
 from cospace.protocol.codes import (
+    CODE_BY_NAME,
     STATE_BUFFER_FULL,
     STATE_MOVING,
     STATE_RECOVERING,
@@ -36,6 +40,7 @@ from cospace.protocol.convert import (
 )
 from cospace.protocol.errors import LineTooLong, ProtocolError
 from cospace.protocol.framing import LineDecoder, decode_request, encode
+from cospace.protocol.limits import MAX_ID, MAX_SAFE_INT
 from cospace.server.core.events import Accepted, Notify, Rejected
 from cospace.server.core.planner import MAX_QUEUE
 from cospace.server.daemon.journal import Entry, JournalError
@@ -85,6 +90,8 @@ class ClientSession:
         self._tokens = float(net.max_requests_per_s)
         self._t_tokens = time.monotonic()
         self._closed = False
+        self.pre_hello = 0
+        """Lines received before hello succeeded (see ``network.max_pre_hello_requests``)."""
         self.tasks: dict[str, str] = {}
         self._relays: set[asyncio.Task[None]] = set()
         """Forwarded requests waiting for the controller's reply."""
@@ -95,22 +102,36 @@ class ClientSession:
         self.send_bytes(encode(msg))
 
     def send_bytes(self, data: bytes) -> None:
-        """Queue encoded bytes; disconnect a client that stopped reading."""
+        """Queue encoded bytes; disconnect a client that stopped reading.
+
+        Never raises: it is called for every session from the controller links' and the
+        planner's paths (events, positions), which one dead client must not break.
+        """
         if self._closed:
             return
         transport = self.writer.transport
+        if transport.is_closing():
+            # the peer is gone (reset) and this session's task has not seen it yet: under uvloop
+            # a write would raise RuntimeError -- in the caller, e.g. a controller link's task
+            self._closed = True
+            return
         if transport.get_write_buffer_size() > MAX_SEND_BUFFER:
             log.warning("session %d (%s) not reading: disconnected", self.serial, self.peer)
             self._closed = True
             transport.abort()
             return
-        self.writer.write(data)
+        try:
+            self.writer.write(data)
+        except (RuntimeError, ConnectionError, OSError) as err:  # never the caller's problem
+            log.info("session %d (%s) write failed: %s", self.serial, self.peer, err)
+            self._closed = True
+            transport.abort()
 
     def close_with(self, event_type: type[m.ClosingEvent], code: str, reason: str) -> None:
         """Tell the client why, then close."""
         if self._closed:
             return
-        rc = ReturnId.SHUTTING_DOWN if code == "shutting_down" else ReturnId.LINE_TOO_LONG
+        rc = CODE_BY_NAME[code]
         # Every event names an arm; a session without one (an observer of every arm, or one
         # that has not said hello) is told under the cell's first arm.
         arm = self.arm or self.daemon.config.arms[0].name
@@ -137,6 +158,9 @@ class ClientSession:
                     self._line(item)
                     if self._closed:
                         return
+                # one chunk (<= 64 KiB) per turn: a flooding client cannot hold the loop
+                # while the controller links' feedback waits
+                await asyncio.sleep(0)
         except (ConnectionError, OSError):
             pass
         finally:
@@ -153,12 +177,19 @@ class ClientSession:
         self._tokens -= 1.0
         return True
 
-    def _line(self, line: Any) -> None:
+    def _line(self, line: bytes) -> None:
+        if self.role is None and not self._before_hello(line):
+            return
+        if self.role is not None and not self._take_token():
+            # refused before any validation: a flood past the rate costs a JSON parse per line
+            reason = "too many requests; retry later"
+            self.send_bytes(quick_refusal(_peek_id(line), ReturnId.RATE_LIMITED, reason))
+            return
         req = decode_request(line)
         if isinstance(req, ProtocolError):
             self.send(req.reply())
             return
-        if not self._take_token():
+        if self.role is None and not self._take_token():
             self.send(m.Reply.fail(req.id, ReturnId.RATE_LIMITED, "too many requests; retry later"))
             return
         try:
@@ -166,6 +197,24 @@ class ClientSession:
         except Exception:  # never let one request take the daemon down
             log.exception("error handling %s from session %d", getattr(req, "op", "?"), self.serial)
             self.send(m.Reply.fail(req.id, ReturnId.NG, "internal error handling the request"))
+
+    def _before_hello(self, line: bytes) -> bool:
+        """A line before hello: True to handle it in full (a ``hello``, or a line that is not
+        a JSON object, which gets its typed error); otherwise it is refused here, cheaply, and
+        counted against ``network.max_pre_hello_requests`` (past it the connection closes)."""
+        self.pre_hello += 1
+        if self.pre_hello > self.daemon.config.network.max_pre_hello_requests:
+            self.daemon.admission.too_many_requests(self)
+            return False
+        try:
+            obj = json.loads(line)
+        except (ValueError, RecursionError):
+            return True
+        if not isinstance(obj, dict) or obj.get("op") == "hello":
+            return True
+        hint = "say hello first"
+        self.send_bytes(quick_refusal(obj.get("id"), ReturnId.UNAUTHORIZED, hint, "op"))
+        return False
 
     # ----------------------------------------------------------------- audit
     def _reject(self, req: m.RequestBase, reply: m.Reply) -> None:
@@ -290,6 +339,8 @@ class ClientSession:
                     ),
                 )
                 return
+            if self._no_room(req):
+                return
             d.owners[req.arm] = self
             log.info("application %s owns %s (%s)", req.client or "?", req.arm, self.peer)
             d.audit("ownership_taken", self, role=req.role, arm=req.arm, client=req.client)
@@ -303,8 +354,11 @@ class ClientSession:
                     ),
                 )
                 return
+            if self._no_room(req):
+                return
         self.role = req.role
         self.arm = req.arm
+        d.admission.authenticated(self)
         app_arm = req.arm if req.role == "application" else None
         recovered = d.status.to_report(app_arm)
         info = m.SessionInfo(
@@ -318,6 +372,16 @@ class ClientSession:
         self.send(m.Reply.ok(req.id, session=info))
         d.audit("hello_ok", self, client=req.client)
         d.status.greet(self, app_arm)
+
+    def _no_room(self, req: m.Hello) -> bool:
+        """True (the hello refused with the reason, the connection closed) when the budget of
+        sessions that said hello is full."""
+        why = self.daemon.admission.room_for_member()
+        if why is None:
+            return False
+        self._hello_refused(req, m.Reply.fail(req.id, ReturnId.RATE_LIMITED, why))
+        self.daemon.admission.member_refused(self, why)
+        return True
 
     def _command(self, req: m.RequestBase) -> None:
         d = self.daemon
@@ -513,6 +577,41 @@ class ClientSession:
                 req.id, ReturnId.NOT_IMPLEMENTED, f"{getattr(req, 'op', '?')} is not supported"
             )
         )
+
+
+_TEMPLATES: dict[tuple[ReturnId, str, str | None], tuple[bytes, bytes]] = {}
+
+
+def quick_refusal(wire_id: object, rc: ReturnId, reason: str, field: str | None = None) -> bytes:
+    """The encoded error reply (``rc``, ``reason``, ``field``) to the request with id
+    ``wire_id`` (as it came off the wire; ``re: null`` unless it is a usable id), the same bytes
+    :func:`~cospace.protocol.framing.encode` gives, from a template cached per refusal."""
+    key = (rc, reason, field)
+    parts = _TEMPLATES.get(key)
+    if parts is None:
+        head, _, tail = encode(m.Reply.fail(0, rc, reason, field=field)).partition(b'"re":0,')
+        parts = _TEMPLATES[key] = (head + b'"re":', b"," + tail)
+    return parts[0] + json.dumps(_usable_id(wire_id)).encode() + parts[1]
+
+
+def _usable_id(x: object) -> int | str | None:
+    """``x`` if it is a request id a reply may carry, else None."""
+    if isinstance(x, bool):
+        return None
+    if isinstance(x, int) and -MAX_SAFE_INT <= x <= MAX_SAFE_INT:
+        return x
+    if isinstance(x, str) and 0 < len(x) <= MAX_ID and x.isprintable():
+        return x
+    return None
+
+
+def _peek_id(line: bytes) -> object:
+    """The ``id`` of a line, if it is a JSON object (no validation), else None."""
+    try:
+        obj = json.loads(line)
+    except (ValueError, RecursionError):
+        return None
+    return obj.get("id") if isinstance(obj, dict) else None
 
 
 def op_of(req: m.RequestBase) -> str:
