@@ -2,13 +2,16 @@
 :mod:`cospace.server.harness.verify`); ``cospace verify faults``: the same under feedback-link and
 controller faults (:mod:`cospace.server.harness.faults`); ``cospace verify tcp``: socket and process
 faults over loopback TCP, the daemon and simulator as real processes for SIGKILL
-(:mod:`cospace.server.harness.tcp_faults`).  Exit code 0 when no scenario failed (with
+(:mod:`cospace.server.harness.tcp_faults`); ``cospace verify hostile``: classes of attack by local
+processes on a live simulator + daemon while an application moves its arm
+(:mod:`cospace.server.harness.hostile`).  Exit code 0 when no scenario failed (with
 ``--no-avoidance``: when collisions were seen, i.e. the check itself can fail), 1 otherwise."""
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import json
 import sys
 import tempfile
@@ -18,7 +21,7 @@ from cospace.robots.cell import CellFileError, load_cell
 from cospace.server.cli.args import PAPER_CELL, cell_argument
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL
 from cospace.server.core.methods import METHOD_NAMES
-from cospace.server.harness import tcp_faults
+from cospace.server.harness import hostile, tcp_faults
 from cospace.server.harness.faults import all_kept, fault_matrix, format_table
 from cospace.server.harness.verify import VerifyReport, verify_random
 
@@ -124,6 +127,29 @@ def run_tcp(args: argparse.Namespace) -> int:
     return 0 if tcp_faults.all_kept(rows) else 1
 
 
+def run_hostile(args: argparse.Namespace) -> int:
+    """Entry of ``cospace verify hostile``: exit 0 when every attack kept every criterion (the
+    application's moves all done, the controller links never lost, RSS growth < 10 MiB, the
+    daemon's fds back to their baseline)."""
+    try:
+        load_cell(args.cell)
+    except CellFileError as err:
+        print(f"cospace verify: {err}", file=sys.stderr)
+        return EXIT_BAD_CELL
+    plan = hostile.QUICK if args.quick else hostile.FULL
+    if args.speed is not None:
+        plan = dataclasses.replace(plan, speed=args.speed)
+    attacks = tuple(args.attack) if args.attack else hostile.ATTACKS
+    with tempfile.TemporaryDirectory(prefix="cospace-verify-hostile-") as tmp:
+        work = Path(args.workdir) if args.workdir is not None else Path(tmp)
+        report = asyncio.run(hostile.hostile_run(str(args.cell), work, plan, attacks))
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(hostile.format_report(report))
+    return 0 if report["ok"] else 1
+
+
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``verify random``."""
     p = subparsers.add_parser("verify", help="randomised ground-truth verification")
@@ -164,3 +190,33 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     t.add_argument("--workdir", default=None, help="keep logs, journal and audit log here")
     t.add_argument("--json", action="store_true", help="print a JSON list of rows")
     t.set_defaults(func=run_tcp)
+    h = sub.add_parser(
+        "hostile",
+        help="floods, idle and storming connections, non-readers and bad input against a live "
+        "simulator + daemon while an application moves",
+        description="Start `cospace sim` and `cospace serve` on loopback, keep an application "
+        "moving arm1 through Table 3, and run each attack from a child process: per attack its "
+        "size and duration, the application's moves done/failed and latency, whether both "
+        "controller links stayed up, the daemon's RSS and open fds. Exit 1 if any criterion "
+        "failed.",
+    )
+    h.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
+    h.add_argument(
+        "--quick", action="store_true", help="a few seconds per attack, fewer sockets (tests)"
+    )
+    h.add_argument(
+        "--attack",
+        action="append",
+        choices=hostile.ATTACKS,
+        default=None,
+        help="run only this attack (repeatable; default: all)",
+    )
+    h.add_argument(
+        "--speed",
+        type=float,
+        default=None,
+        help="sim (and planner) seconds per wall second (default: 1, with --quick 4)",
+    )
+    h.add_argument("--workdir", default=None, help="keep the daemon's and simulator's logs here")
+    h.add_argument("--json", action="store_true", help="print one JSON object")
+    h.set_defaults(func=run_hostile)

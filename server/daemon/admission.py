@@ -117,13 +117,15 @@ class Admission:
             )
 
     def too_many_requests(self, session: ClientSession) -> None:
-        """``session`` sent more lines before its hello than the budget allows: close it."""
+        """``session`` sent more lines before its hello than the budget allows: close it
+        (from its own task, lingering: it is still sending)."""
         n = self.daemon.config.network.max_pre_hello_requests
         self.refuse(
             session,
             "pre_hello_requests",
             "unauthorized",
             f"more than {n} requests before hello (network.max_pre_hello_requests)",
+            linger=True,
         )
 
     def room_for_member(self) -> str | None:
@@ -147,13 +149,15 @@ class Admission:
         """``session``'s connection ended."""
         self.authenticated(session)
 
-    def refuse(self, session: ClientSession, kind: str, code: str, reason: str) -> None:
-        """Tell ``session`` why (a ``closing`` event with ``code``), close it, count, audit and
-        log (throttled)."""
+    def refuse(
+        self, session: ClientSession, kind: str, code: str, reason: str, *, linger: bool = False
+    ) -> None:
+        """Tell ``session`` why (a ``closing`` event with ``code``), close it (``linger``: see
+        :meth:`ClientSession.close_with`), count, audit and log (throttled)."""
         self.left(session)
         self.refused[kind] += 1
         self.throttle.warning(
             kind, "connection refused (%s) for %s: %s", kind, session.peer, reason
         )
         self.daemon.audit("admission_refused", session, refusal=kind, code=code, reason=reason)
-        session.close_with(m.ClosingEvent, code, reason)
+        session.close_with(m.ClosingEvent, code, reason, linger=linger)

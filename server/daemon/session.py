@@ -13,6 +13,7 @@ send buffer passes a bound, so a slow client can never stall the planner.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import itertools
 import json
@@ -52,6 +53,12 @@ log = logging.getLogger("cospace.session")
 
 MAX_SEND_BUFFER = 1 << 20
 """Bytes a client may leave unread before it is disconnected (1 MiB)."""
+LINGER_S = 1.0
+"""Wall seconds a session closed while its client was still sending (a line over the limit,
+too many requests before hello) goes on reading and dropping input, so that the reason reaches
+the client instead of a reset: 1 s lets a client finish a write of a few MB on loopback."""
+LINGER_BYTES = 16 << 20
+"""Bytes a lingering session drops at most (16 MiB) before it closes anyway."""
 SERVER_NAME = "cospace/0.1.0"
 
 FORWARDED_OWNER = frozenset(
@@ -90,6 +97,7 @@ class ClientSession:
         self._tokens = float(net.max_requests_per_s)
         self._t_tokens = time.monotonic()
         self._closed = False
+        self._linger = False
         self.pre_hello = 0
         """Lines received before hello succeeded (see ``network.max_pre_hello_requests``)."""
         self.tasks: dict[str, str] = {}
@@ -127,8 +135,16 @@ class ClientSession:
             self._closed = True
             transport.abort()
 
-    def close_with(self, event_type: type[m.ClosingEvent], code: str, reason: str) -> None:
-        """Tell the client why, then close."""
+    def close_with(
+        self, event_type: type[m.ClosingEvent], code: str, reason: str, *, linger: bool = False
+    ) -> None:
+        """Tell the client why, then close.
+
+        ``linger`` (only from this session's own task, while the client is still sending):
+        half-close and let :meth:`run` discard what the client still sends (at most
+        :data:`LINGER_S`, :data:`LINGER_BYTES`) before closing, so that the kernel does not
+        reset the connection over unread bytes and drop the reason before the client reads it.
+        """
         if self._closed:
             return
         rc = CODE_BY_NAME[code]
@@ -139,7 +155,25 @@ class ClientSession:
             self.send(event_type(arm=arm, t=self.daemon.now(), rc=rc, code=code, reason=reason))
         finally:  # the session closes even if the event cannot be sent
             self._closed = True
-            self.writer.close()
+            if linger and not self.writer.transport.is_closing() and self.writer.can_write_eof():
+                self._linger = True
+                with contextlib.suppress(Exception):
+                    self.writer.write_eof()
+            else:
+                self.writer.close()
+
+    async def _discard_input(self) -> None:
+        """After a lingering close: read and drop the client's bytes until it closes, or for at
+        most LINGER_S / LINGER_BYTES; then close."""
+        n = 0
+        with contextlib.suppress(ConnectionError, OSError, TimeoutError):
+            async with asyncio.timeout(LINGER_S):
+                while n < LINGER_BYTES:
+                    data = await self.reader.read(65536)
+                    if not data:
+                        break
+                    n += len(data)
+        self.writer.close()
 
     # -------------------------------------------------------------------- loop
     async def run(self) -> None:
@@ -153,7 +187,7 @@ class ClientSession:
                 for item in decoder.feed(data):
                     if isinstance(item, LineTooLong):
                         self.send(item.reply())
-                        self.close_with(m.ClosingEvent, "line_too_long", item.reason)
+                        self.close_with(m.ClosingEvent, "line_too_long", item.reason, linger=True)
                         return
                     self._line(item)
                     if self._closed:
@@ -164,7 +198,9 @@ class ClientSession:
         except (ConnectionError, OSError):
             pass
         finally:
-            if not self._closed:
+            if self._linger:
+                await self._discard_input()
+            elif not self._closed:
                 self._closed = True
                 self.writer.close()
 
