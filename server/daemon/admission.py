@@ -76,6 +76,9 @@ class Admission:
         """Refusals so far, by kind (``evicted``, ``hello_timeout``, ``pre_hello_requests``,
         ``members_full``, ``shutting_down``)."""
         self.throttle = LogThrottle(log)
+        self.lingering = 0
+        """Closed sessions still dropping their client's input (see
+        :meth:`ClientSession.close_with`)."""
 
     @property
     def members(self) -> int:

@@ -182,6 +182,7 @@ class PlannerDaemon:
                 self.admission.left(session)
                 self.session_closed(session)
                 self.audit("session_closed", session)
+                await session.finish()  # a lingering close drops the rest of its input
 
         self._server = await asyncio.start_server(
             on_client, self.host, self.port, ssl=ssl_ctx, limit=net.max_line_bytes + 2

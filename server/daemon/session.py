@@ -59,6 +59,9 @@ too many requests before hello) goes on reading and dropping input, so that the 
 the client instead of a reset: 1 s lets a client finish a write of a few MB on loopback."""
 LINGER_BYTES = 16 << 20
 """Bytes a lingering session drops at most (16 MiB) before it closes anyway."""
+MAX_LINGERING = 32
+"""Sessions lingering at once, at most (beyond it they close at once): each holds an fd for up
+to LINGER_S outside the budgets of :mod:`cospace.server.daemon.admission`."""
 SERVER_NAME = "cospace/0.1.0"
 
 FORWARDED_OWNER = frozenset(
@@ -155,16 +158,34 @@ class ClientSession:
             self.send(event_type(arm=arm, t=self.daemon.now(), rc=rc, code=code, reason=reason))
         finally:  # the session closes even if the event cannot be sent
             self._closed = True
-            if linger and not self.writer.transport.is_closing() and self.writer.can_write_eof():
+            admission = self.daemon.admission
+            if (
+                linger
+                and admission.lingering < MAX_LINGERING
+                and not self.writer.transport.is_closing()
+                and self.writer.can_write_eof()
+            ):
                 self._linger = True
+                admission.lingering += 1
                 with contextlib.suppress(Exception):
                     self.writer.write_eof()
             else:
                 self.writer.close()
 
+    async def finish(self) -> None:
+        """After the session ended (ownership given up, budgets released): if it was closed
+        lingering, read and drop the client's bytes until it closes, or for at most LINGER_S /
+        LINGER_BYTES; then close."""
+        if not self._linger:
+            return
+        self._linger = False
+        try:
+            await self._discard_input()
+        finally:
+            self.daemon.admission.lingering -= 1
+            self.writer.close()
+
     async def _discard_input(self) -> None:
-        """After a lingering close: read and drop the client's bytes until it closes, or for at
-        most LINGER_S / LINGER_BYTES; then close."""
         n = 0
         with contextlib.suppress(ConnectionError, OSError, TimeoutError):
             async with asyncio.timeout(LINGER_S):
@@ -173,7 +194,6 @@ class ClientSession:
                     if not data:
                         break
                     n += len(data)
-        self.writer.close()
 
     # -------------------------------------------------------------------- loop
     async def run(self) -> None:
@@ -198,9 +218,7 @@ class ClientSession:
         except (ConnectionError, OSError):
             pass
         finally:
-            if self._linger:
-                await self._discard_input()
-            elif not self._closed:
+            if not self._closed:
                 self._closed = True
                 self.writer.close()
 
