@@ -19,6 +19,15 @@ from .conftest import TIMEOUT_S, RawPeer, Rig
 
 pytestmark = pytest.mark.asyncio
 
+STRANGERS = 32
+"""``network.max_unauthenticated`` of the paper cell (the default; checked below)."""
+
+
+async def test_the_paper_cell_has_the_default_budgets(paper_cell: CellConfig) -> None:
+    net = paper_cell.network
+    assert (net.max_unauthenticated, net.max_connections) == (STRANGERS, 64)
+    assert net.hello_timeout_s == 5.0 and net.max_pre_hello_requests == 2048
+
 
 def with_network(config: CellConfig, **fields: Any) -> CellConfig:
     net = config.network.model_copy(update=fields)
@@ -36,8 +45,8 @@ def closing(msgs: list[dict[str, Any]]) -> dict[str, Any]:
 async def test_idle_strangers_do_not_lock_out_a_hello(rig: Rig) -> None:
     """More idle pre-hello sockets than every budget: a newcomer is served at once, and each
     stranger closed to make room is told why."""
-    net = rig.config.network
-    n = net.max_connections + net.max_unauthenticated + 6
+    n = 100  # more than max_connections (64) and max_unauthenticated (32) together
+    budget = STRANGERS
     idle = [await RawPeer.connect(rig.port) for _ in range(n)]
     rig.peers += idle
     await asyncio.sleep(0.2)
@@ -49,13 +58,13 @@ async def test_idle_strangers_do_not_lock_out_a_hello(rig: Rig) -> None:
     assert (await obs.getStatus()).state == "running"
     # the oldest were closed, each with a reason; the newest still wait for their hello
     evicted = 0
-    for peer in idle[: n - net.max_unauthenticated]:
+    for peer in idle[: n - budget]:
         event = closing(await peer.eof(timeout=2.0))
         assert (event["rc"], event["code"]) == (-107, "rate_limited")
         assert "max_unauthenticated" in event["reason"]
         evicted += 1
-    assert evicted >= n - net.max_unauthenticated
-    assert len(rig.d.admission.strangers) <= net.max_unauthenticated
+    assert evicted == n - budget
+    assert len(rig.d.admission.strangers) <= budget
 
 
 async def test_hello_deadline_closes_a_silent_connection_with_a_reason(
@@ -130,8 +139,7 @@ async def test_refusals_are_logged_at_a_bounded_rate(
 ) -> None:
     """A burst of refusals of one kind is one log line (and a count), not one line each."""
     caplog.set_level(logging.WARNING, logger="cospace.admission")
-    net = rig.config.network
-    peers = [await RawPeer.connect(rig.port) for _ in range(net.max_unauthenticated + 40)]
+    peers = [await RawPeer.connect(rig.port) for _ in range(STRANGERS + 40)]
     rig.peers += peers
     for peer in peers[:40]:
         closing(await peer.eof(timeout=2.0))

@@ -98,23 +98,36 @@ async def test_flood_and_reset_keeps_both_controller_links(rig: Rig, who: str) -
     assert all(link.restarts == 0 and link.crashes == 0 for link in rig.d.links.values())
 
 
-async def test_publishing_to_a_reset_session_never_raises(rig: Rig) -> None:
-    """The root cause, directly: an observer whose transport is gone before its session's task
-    noticed; events and positions for it come from the links' and the planner's paths."""
+async def test_a_dead_session_in_the_publish_path_costs_no_link(rig: Rig) -> None:
+    """The root cause, directly: an observer whose transport is already closed while the
+    daemon still lists it as open (the window between a reset and its session's task running).
+    Feedback keeps coming: the ``position`` events for it are written from inside the
+    controller links' read tasks, which a write error (uvloop: ``RuntimeError``) once killed."""
+    rec = await rig.recorder()
+    before = set(rig.d.sessions)
     obs = await rig.raw()
     reply = await obs.request(
         "hello", role="observer", credential=rig.config.network.observer_credential
     )
     assert reply["code"] == "OK"
-    (session,) = [s for s in rig.d.sessions if s.role == "observer"]
-    session.writer.transport.abort()  # its task has not run since: it does not know yet
-    q = np.zeros(6)
-    for seq in range(10):
-        rig.d.position("arm1", q, seq)  # a position event every 5th report
-    rig.d.publish("arm1", Fault("controller_failed", "test", active=False))
+    (session,) = set(rig.d.sessions) - before
+    session.writer.transport.abort()
+    await asyncio.sleep(0.1)  # the transport is closed (uvloop: its handle too) ...
+    session._closed = False  # ... and the session not yet known to be (the window, held open)
+    rig.d.sessions.add(session)
+    try:
+        rig.d.publish("arm1", Fault("controller_failed", "test", active=False))
+        q = np.zeros(6)
+        for seq in range(10):
+            rig.d.position("arm1", q, seq)  # a position event every 5th report
+        session._closed = False
+        await asyncio.sleep(0.5)  # real feedback, through both links' tasks
+    finally:
+        rig.d.sessions.discard(session)
+    assert all(link.connected for link in rig.d.links.values())
+    assert not rec.of("fault", code="controller_failed", active=True), rec.of("fault")
     app = await rig.app("arm1")
     await app.wait_done(await app.dwell(0.1), timeout=TIMEOUT_S)
-    assert all(link.connected for link in rig.d.links.values())
 
 
 @pytest.mark.parametrize("where", ["in a connection", "in the task itself"])
