@@ -127,7 +127,9 @@ class ClientSession:
             self._closed = True
             return
         if transport.get_write_buffer_size() > MAX_SEND_BUFFER:
-            log.warning("session %d (%s) not reading: disconnected", self.serial, self.peer)
+            self.daemon.admission.throttle.warning(
+                "not_reading", "session %d (%s) not reading: disconnected", self.serial, self.peer
+            )
             self._closed = True
             transport.abort()
             return
@@ -373,7 +375,12 @@ class ClientSession:
             assert req.arm is not None
             secret = net.credentials.get(req.arm)
             if secret is not None and not _same(secret, req.credential):
-                log.warning("hello refused for %s from %s: wrong credential", req.arm, self.peer)
+                d.admission.throttle.warning(
+                    "wrong_credential",
+                    "hello refused for %s from %s: wrong credential",
+                    req.arm,
+                    self.peer,
+                )
                 self._hello_refused(
                     req,
                     m.Reply.fail(
