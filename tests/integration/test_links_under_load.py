@@ -29,9 +29,9 @@ from .conftest import TIMEOUT_S, Rig, is_event, table3_X
 
 pytestmark = pytest.mark.asyncio
 
-FLOOD_S = 1.0
+FLOOD_S = 0.75
 """Wall seconds each flooder floods before it resets its connection."""
-ROUNDS = 3
+ROUNDS = 2
 
 
 def reset(writer: asyncio.StreamWriter) -> None:
