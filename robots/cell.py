@@ -150,9 +150,11 @@ class NetworkConfig(_Model):
     tls_cert: str | None = None
     tls_key: str | None = None
     max_connections: Annotated[int, Field(ge=1)] = 64
-    """Sessions that have said ``hello`` (applications and observers) at once.  A ``hello``
-    past it is refused (``rate_limited``, with the reason) and the connection closed.  64: the
-    16 arms a cell may have, each with its application and up to three observers."""
+    """Sessions that have said ``hello`` (applications and observers) at once.  An observer's
+    ``hello`` past it is refused (``rate_limited``, with the reason) and the connection closed;
+    an application's for a free arm is always accepted (there is at most one per arm), so
+    observers cannot crowd applications out.  64: the 16 arms a cell may have, each with its
+    application and up to three observers."""
     max_unauthenticated: Annotated[int, Field(ge=1)] = 32
     """Connections that have not said ``hello`` yet, counted apart from ``max_connections`` so
     that strangers cannot crowd out applications.  When one more arrives, the *oldest* of them

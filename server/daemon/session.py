@@ -400,8 +400,8 @@ class ClientSession:
                     ),
                 )
                 return
-            if self._no_room(req):
-                return
+            # no members' budget here: one application per arm bounds them, and observers
+            # (anyone with the observer credential) must not crowd an application out
             d.owners[req.arm] = self
             log.info("application %s owns %s (%s)", req.client or "?", req.arm, self.peer)
             d.audit("ownership_taken", self, role=req.role, arm=req.arm, client=req.client)

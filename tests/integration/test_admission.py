@@ -117,8 +117,9 @@ async def test_requests_before_hello_are_refused_cheaply_and_bounded(
 async def test_the_members_budget_refuses_a_hello_with_a_reason(
     rig_factory: Callable[..., Rig], paper_cell: CellConfig
 ) -> None:
-    """Sessions that said hello have their own budget: the one past it gets a refused hello
-    (``rate_limited``, with the reason) and a ``closing`` event, not a silent close."""
+    """Sessions that said hello have their own budget: an observer past it gets a refused
+    hello (``rate_limited``, with the reason) and a ``closing`` event, not a silent close; an
+    application for a free arm is still served."""
     rig = await rig_factory(config=with_network(paper_cell, max_connections=2)).start()
     await rig.app("arm1")
     await rig.observer()
@@ -129,6 +130,9 @@ async def test_the_members_budget_refuses_a_hello_with_a_reason(
     assert (reply["rc"], reply["code"]) == (-107, "rate_limited")
     assert "max_connections" in reply["error"]["reason"]
     closing(rest)
+    # observers cannot crowd out an application: arm2's is served past the budget
+    app2 = await rig.app("arm2")
+    await app2.wait_done(await app2.dwell(0.05), timeout=TIMEOUT_S)
     # strangers have a budget of their own: they are still admitted meanwhile
     stranger = await rig.raw()
     assert (await stranger.request("getState"))["code"] == "unauthorized"
