@@ -238,6 +238,8 @@ PLANNER_EVENT_NAMES: frozenset[str] = frozenset(
         "TaskDone",
         "StateChanged",
         "Fault",
+        "Held",
+        "Resumed",
     }
 )
 """Class names of ``cospace.server.core.events.PlannerEvent`` that :func:`event_to_wire` maps."""
@@ -282,6 +284,10 @@ def event_to_wire(
         )
     if kind == "Done":
         return m.DoneEvent(cmd=cmd(), **common)
+    if kind == "Held":
+        return m.HeldEvent(cmd=cmd(), reason=str(ev.reason), **common)
+    if kind == "Resumed":
+        return m.ResumedEvent(cmd=cmd(), **common)
     if kind == "TaskDone":
         return m.TaskDoneEvent(task=str(ev.task), **common)
     if kind == "StateChanged":

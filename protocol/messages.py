@@ -933,6 +933,22 @@ class DoneEvent(EventBase):
     cmd: RequestId
 
 
+class HeldEvent(EventBase):
+    """The planner holds the arm's motion for command ``cmd`` (method ``guarded``: it is about
+    to reach space another arm is still leaving): ``reason``."""
+
+    event: Literal["held"] = "held"
+    cmd: RequestId
+    reason: Text
+
+
+class ResumedEvent(EventBase):
+    """The planner let the arm's held motion for command ``cmd`` go on."""
+
+    event: Literal["resumed"] = "resumed"
+    cmd: RequestId
+
+
 class FailedEvent(EventBase):
     """Command ``cmd`` ended without completing."""
 
@@ -1009,6 +1025,8 @@ EVENT_TYPES_LIST: tuple[type[EventBase], ...] = (
     PositionEvent,
     FaultEvent,
     ClosingEvent,
+    HeldEvent,
+    ResumedEvent,
 )
 
 Event = Annotated[
@@ -1022,7 +1040,9 @@ Event = Annotated[
     | ArmStateEvent
     | PositionEvent
     | FaultEvent
-    | ClosingEvent,
+    | ClosingEvent
+    | HeldEvent
+    | ResumedEvent,
     Field(discriminator="event"),
 ]
 """Any event, discriminated on ``event``."""

@@ -174,6 +174,8 @@ def events() -> list[m.EventBase]:
         m.StartedEvent(cmd=3, controllerCmd="3", origin="app", **c),
         m.StartedEvent(cmd=3, controllerCmd="wp-1", origin="wp", **c),
         m.DoneEvent(cmd=3, **c),
+        m.HeldEvent(cmd=3, reason="entering space arm2 still leaves", **c),
+        m.ResumedEvent(cmd=3, **c),
         m.FailedEvent(cmd=3, rc=ReturnId.NG, code="NG", reason="controller fault", **c),
         m.FailedEvent(
             cmd=3,

@@ -119,6 +119,8 @@ def test_every_planner_event_converts() -> None:
         pe.TaskDone("t1"),
         pe.StateChanged("BUSY"),
         pe.Fault("stale_feedback", "late", active=False),
+        pe.Held("5", "entering space arm2 still leaves"),
+        pe.Resumed("5"),
     ]
     wire = [event_to_wire(ev, "arm1", 1.25, request_ids={"5": 5}) for ev in evs]
     for w in wire:
@@ -128,7 +130,10 @@ def test_every_planner_event_converts() -> None:
     assert isinstance(rej, m.RejectedEvent) and rej.cmd == "p" and rej.rc == ReturnId.UNREACHABLE
     assert isinstance(wait, m.WaitingEvent) and wait.blockedBy == ("arm2",)
     assert isinstance(st, m.StartedEvent) and st.origin == "wp" and st.controllerCmd == "wp-1"
-    assert isinstance(wire[-1], m.FaultEvent) and not wire[-1].active
+    assert isinstance(wire[-3], m.FaultEvent) and not wire[-3].active
+    held, resumed = wire[-2:]
+    assert isinstance(held, m.HeldEvent) and held.cmd == 5 and "arm2" in held.reason
+    assert isinstance(resumed, m.ResumedEvent) and resumed.cmd == 5
     with pytest.raises(LocalProtocolError):
         event_to_wire(object(), "arm1", 0.0)
 

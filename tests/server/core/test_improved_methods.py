@@ -54,8 +54,8 @@ def test_table3_completes_without_invariant_violations(paper_cell, method) -> No
     unreserved: list[str] = []
     orig = p._release
 
-    def checked(rec, cmd, for_cmd, sweep, out, now):  # type: ignore[no-untyped-def]
-        orig(rec, cmd, for_cmd, sweep, out, now)
+    def checked(rec, cmd, for_cmd, sweep, out, now, **kw):  # type: ignore[no-untyped-def]
+        orig(rec, cmd, for_cmd, sweep, out, now, **kw)
         if sweep is not None and not p.table.contains(rec.index, sweep.elements):
             unreserved.append(cmd.id)
 

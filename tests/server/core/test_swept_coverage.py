@@ -45,6 +45,8 @@ def _cell(path_model: str) -> CellModel:
     doc = copy.deepcopy(doc)
     for arm in doc["arms"]:
         arm["path_model"] = path_model
+        if path_model == "joint":
+            arm.pop("stop", None)  # declared in tool-path mm, not joint-path degrees
     return CellModel(parse_cell(doc, f"paper ({path_model})"))
 
 
