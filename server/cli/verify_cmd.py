@@ -255,7 +255,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "controller links stayed up, the daemon's RSS and open fds. Exit 1 if any criterion "
         "failed.",
     )
-    h.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
+    h.add_argument(
+        "--cell",
+        type=cell_argument,
+        default=PAPER_CELL,
+        metavar="FILE",
+        help="cell file or shipped cell name (default: paper)",
+    )
     h.add_argument(
         "--quick", action="store_true", help="a few seconds per attack, fewer sockets (tests)"
     )

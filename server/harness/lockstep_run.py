@@ -35,6 +35,7 @@ from cospace.server.core.events import (
     TaskDone,
 )
 from cospace.server.core.methods.base import Method
+from cospace.server.core.methods.guarded import Guarded
 from cospace.server.core.planner import Planner
 from cospace.sim_backend import events as sim_events
 from cospace.sim_backend.controller import PathDeviation
@@ -122,7 +123,7 @@ def run_programs(
     early by returning True (the run then counts as not completed unless it was).
     """
     planner = Planner(cell, method)
-    guarded = hasattr(method, "guard_stats")
+    guarded = isinstance(method, Guarded)
     sim_class = RealtimeSim if guarded else LockstepSim
     sim = sim_class(
         config, q_start, feedback_delay_s=feedback_delay_s, faults=faults, deviations=deviations
@@ -257,9 +258,9 @@ def run_programs(
         first_violation=first_violation,
         realtime_factor=stats.realtime_factor,
         commands_done=sum(len(v) for v in done_ids.values()),
-        holds=getattr(getattr(method, "guard_stats", None), "holds", 0),
-        resumes=getattr(getattr(method, "guard_stats", None), "resumes", 0),
-        guarded_releases=getattr(getattr(method, "guard_stats", None), "guarded_releases", 0),
+        holds=method.guard_stats.holds if isinstance(method, Guarded) else 0,
+        resumes=method.guard_stats.resumes if isinstance(method, Guarded) else 0,
+        guarded_releases=method.guard_stats.guarded_releases if isinstance(method, Guarded) else 0,
         max_overrun_m=max(
             (max(c.max_overrun, 0.0) for c in realtime.arm_controllers.values()), default=0.0
         )

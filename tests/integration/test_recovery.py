@@ -106,7 +106,11 @@ async def test_a_clean_start_is_starting_not_recovering(
     rig = rig_factory(speed=1.0, daemon_kw={"journal": str(tmp_path / "j.jsonl")})
     await rig.start({arm: ("127.0.0.1", f.port) for arm, f in fakes.items()})
     obs = await rig.observer()
-    assert (await obs.getStatus()).state == "running"
+    # "starting" until the status tick has seen every arm standing; never "recovering"
+    async with asyncio.timeout(TIMEOUT_S):
+        while (state := (await obs.getStatus()).state) == "starting":
+            await asyncio.sleep(0.02)
+    assert state == "running"
     app = await rig.app("arm1")
     assert app.recovered == [] and app.session is not None and app.session.recovered is None
     cid = await app.dwell(0.05)
