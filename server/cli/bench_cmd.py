@@ -38,7 +38,7 @@ from cospace.server.cli import (
     bench_scenarios,
     bench_table4,
 )
-from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.cli.args import add_cell_option
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK, build_cell
 from cospace.server.core.cell_model import CellModel
 from cospace.server.core.paths import PathError
@@ -207,13 +207,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="p50/p99 of FK, IK, occupancy and a 300 mm path sweep, in µs",
         description="Time FK, IK, occupancy of a configuration and a 300 mm move's sweep (µs).",
     )
-    kin.add_argument(
-        "--cell",
-        type=cell_argument,
-        default=PAPER_CELL,
-        metavar="FILE",
-        help="cell file or shipped cell name (default: paper)",
-    )
+    add_cell_option(kin)
     kin.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     kin.add_argument(
         "--repeat",

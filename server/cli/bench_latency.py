@@ -13,7 +13,7 @@ import json
 from typing import Any
 
 from cospace.robots.cell import load_cell
-from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.cli.args import add_cell_option
 from cospace.server.core.cell_model import CellModel
 from cospace.server.harness.latency import planner_latencies, relay_latency, run_relay
 
@@ -67,13 +67,7 @@ def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         "feedback update and a deadlock check, and the relay of an application's move to its "
         "controller over loopback sockets (asyncio and uvloop, 2 and 8 clients).",
     )
-    p.add_argument(
-        "--cell",
-        type=cell_argument,
-        default=PAPER_CELL,
-        metavar="FILE",
-        help="cell file or shipped cell name (default: paper)",
-    )
+    add_cell_option(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--repeat", type=int, default=200, help="planner samples per figure")
     p.add_argument("--moves", type=int, default=200, help="relayed moves per configuration")

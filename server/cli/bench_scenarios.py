@@ -23,7 +23,7 @@ from typing import Any
 from cospace.clients.scenarios.format import ScenarioFileError, load_scenario
 from cospace.clients.scenarios.table3 import table3_program
 from cospace.robots.cell import CellFileError, load_cell
-from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.cli.args import add_cell_option
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
 from cospace.server.core.cell_model import CellModel
 from cospace.server.core.paths import PathError
@@ -156,13 +156,7 @@ def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         metavar="FILE",
         help="scenario file (docs/scenarios.md; default: Table 3 twice)",
     )
-    o.add_argument(
-        "--cell",
-        type=cell_argument,
-        default=PAPER_CELL,
-        metavar="FILE",
-        help="cell for Table 3 (without FILE)",
-    )
+    add_cell_option(o, "cell for Table 3 (without FILE)")
     o.add_argument(
         "--step",
         type=_positive,

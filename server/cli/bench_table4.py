@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from cospace.robots.cell import CellFileError, load_cell
-from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.cli.args import add_cell_option
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
 from cospace.server.core.methods import METHOD_NAMES
 from cospace.server.harness.table4 import format_report, q_value, run_table4
@@ -66,13 +66,7 @@ def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         help="the paper's Table 3/4 experiment: T1, T2, T3, Q, collisions",
         description="Table 3 run twice with no avoidance, method 1, method 2 and improved methods.",
     )
-    p.add_argument(
-        "--cell",
-        type=cell_argument,
-        default=PAPER_CELL,
-        metavar="FILE",
-        help="cell file or shipped cell name (default: paper)",
-    )
+    add_cell_option(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--charts", type=Path, default=None, metavar="DIR", help="write SVG charts")
     p.set_defaults(func=run)

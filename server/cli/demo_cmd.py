@@ -25,7 +25,7 @@ from typing import Any
 from cospace.clients.client import Client, connect
 from cospace.clients.scenarios.table3 import table3_program
 from cospace.robots.cell import CellConfig, CellFileError, load_cell
-from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.cli.args import add_cell_option
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
 from cospace.server.cli.serve_cmd import run_loop
 from cospace.server.core.methods import DAEMON_METHOD_NAMES
@@ -234,13 +234,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "the completion time, ground-truth collisions and clearance, waiting positions and "
         "step-asides, and the lockstep run of the same workload.",
     )
-    p.add_argument(
-        "--cell",
-        type=cell_argument,
-        default=PAPER_CELL,
-        metavar="FILE",
-        help="cell file or shipped cell name (default: paper)",
-    )
+    add_cell_option(p)
     p.add_argument(
         "--method",
         choices=DAEMON_METHOD_NAMES,

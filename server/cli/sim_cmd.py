@@ -32,7 +32,7 @@ import numpy.typing as npt
 from cospace.clients.scenarios.table3 import TABLE3
 from cospace.robots.cell import CellConfig, CellFileError, load_cell
 from cospace.robots.frames import tool_pose_mm_deg
-from cospace.server.cli.args import PAPER_CELL, cell_argument
+from cospace.server.cli.args import add_cell_option
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
 from cospace.sim_backend.controller import PathDeviation
 from cospace.sim_backend.mli_server import SimServer, solve_start_q
@@ -188,13 +188,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
             "summary on stdout at exit (SIGINT/SIGTERM or --duration)."
         ),
     )
-    p.add_argument(
-        "--cell",
-        type=cell_argument,
-        default=PAPER_CELL,
-        metavar="FILE",
-        help="cell file or shipped cell name (default: paper)",
-    )
+    add_cell_option(p)
     p.add_argument(
         "--speed",
         type=_positive,
