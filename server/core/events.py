@@ -8,7 +8,8 @@ lockstep harness) carries out in order:
 - :class:`Notify`: tell ``arm``'s application (and observers) about ``event``.
 - :class:`Authorize`: give ``arm``'s controller a movement authority (``guarded`` method).
 - :class:`Hold` / :class:`Resume`: hold ``arm``'s motion (the planner's own channel, beside
-  the controller's authority) / let it go on.
+  the controller's authority) / let it go on; :class:`Stop`: end it (a hold that lasted
+  longer than ``timing.deadlock_fail_s``).
 
 Events are frozen and carry only plain data (SI units).
 """
@@ -181,4 +182,13 @@ class Resume:
     arm: str
 
 
-Action = Release | Notify | Authorize | Hold | Resume
+@dataclass(frozen=True)
+class Stop:
+    """Stop ``arm``'s motion for good (MCI ``stop``: brake to rest, drop what is queued at the
+    controller); the controller then reports the motion failed: ``why``."""
+
+    arm: str
+    why: str
+
+
+Action = Release | Notify | Authorize | Hold | Resume | Stop

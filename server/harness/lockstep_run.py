@@ -32,6 +32,7 @@ from cospace.server.core.events import (
     Rejected,
     Release,
     Resume,
+    Stop,
     TaskDone,
 )
 from cospace.server.core.methods.base import Method
@@ -165,6 +166,8 @@ def run_programs(
             elif realtime is not None and isinstance(act, Hold):
                 realtime.arm_controllers[act.arm].pause()
                 held_since.setdefault(act.arm, now)
+            elif realtime is not None and isinstance(act, Stop):
+                realtime.arm_controllers[act.arm].stop()  # the motion is reported failed
             elif realtime is not None and isinstance(act, Resume):
                 realtime.arm_controllers[act.arm].resume()
                 if act.arm in held_since:

@@ -21,7 +21,9 @@ second safety basis, ``docs/design.md`` "Guarded release") releases it earlier:
   arm's speed bound and the declared stop data (hold latency, stop distance at full speed), it
   issues :class:`~cospace.server.core.events.Hold` at the latest tick after which a hold could
   no longer stop the arm before the limit, and :class:`~cospace.server.core.events.Resume` once
-  the limit has moved far enough ahead again.
+  the limit has moved far enough ahead again.  A hold that outlasts ``timing.deadlock_fail_s``
+  stops the motion (:class:`~cospace.server.core.events.Stop`) and so fails its command, as an
+  unresolved deadlock does: every accepted command ends.
 
 Relies on (besides what method 2 relies on): the declared stop data bounding the true one
 (hold latency, stop distance at any speed up to the bound), the speed bound, and the controller
@@ -42,7 +44,16 @@ from cospace.robots.description import load_robot
 from cospace.robots.frames import MM
 from cospace.robots.stopping import StopData
 from cospace.server.core import intsets
-from cospace.server.core.events import Action, Authorize, Held, Hold, Notify, Resume, Resumed
+from cospace.server.core.events import (
+    Action,
+    Authorize,
+    Held,
+    Hold,
+    Notify,
+    Resume,
+    Resumed,
+    Stop,
+)
 from cospace.server.core.methods.base import Decision
 from cospace.server.core.methods.timed import Timed
 from cospace.server.core.paths import PathSweep
@@ -78,6 +89,8 @@ class _Authority:
     expires: float
     held: bool = False
     hold_since: float = 0.0
+    stopped: bool = False
+    """A Stop was sent: the hold lasted longer than ``timing.deadlock_fail_s``."""
 
     @property
     def complete(self) -> bool:
@@ -94,6 +107,8 @@ class GuardStats:
     resumes: int = 0
     held_s: float = 0.0
     """Total time (s) arms spent held by the guard."""
+    stops: int = 0
+    """Motions stopped because their hold outlasted ``timing.deadlock_fail_s``."""
 
 
 class Guarded(Timed):
@@ -302,6 +317,18 @@ class Guarded(Timed):
             margin = RESUME_HYSTERESIS_S * self._speed_bound(arm, sw)
             if worst + margin < limit:
                 self._resume(rec, auth, now, out)
+            elif not auth.stopped and now - auth.hold_since >= p.timing.deadlock_fail_s:
+                # bounded waiting, as for a deadlock: the motion is stopped and its command
+                # fails (the controller reports it); its reservation stays until it is seen
+                # standing
+                auth.stopped = True
+                why = (
+                    f"held {now - auth.hold_since:.1f} s (deadlock_fail_s) entering space "
+                    f"{self._holders(arm, sw)} does not leave: motion stopped"
+                )
+                self.guard_stats.stops += 1
+                out.append(Notify(rec.name, Held(rec.inflight_for, why)))
+                out.append(Stop(rec.name, why))
 
     def _resume(self, rec: ArmRecord, auth: _Authority, now: float, out: list[Action]) -> None:
         auth.held = False

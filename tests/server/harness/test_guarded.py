@@ -128,10 +128,13 @@ def _stop_leaving_arm_dead(config: CellConfig) -> RunResult:
 
 
 def test_a_leaving_arm_that_stops_dead_holds_the_entering_one(paper: CellConfig) -> None:
+    """Held, then (after deadlock_fail_s, 10 s) stopped: its command fails, nothing collides."""
     r = _stop_leaving_arm_dead(paper)
     assert r.collisions == 0
     assert r.invariant_violations == 0, r.first_violation
     assert r.max_overrun_m <= 1e-6
+    assert r.holds >= 1
+    assert any("stopped" in f for f in r.failed), r.failed
 
 
 @pytest.mark.parametrize("ignored", ["authorize", "pause"])
