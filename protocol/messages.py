@@ -326,6 +326,21 @@ class Dwell(RequestBase):
     seconds: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0.0, le=MAX_DWELL_S)]
 
 
+class SetMovementAuthority(RequestBase):
+    """cospace extension, planner -> controller (method ``guarded``): the arm may not pass
+    ``limit`` (fraction 0..1 of controller command ``cmdId``'s path, measured as the arm's path
+    model measures it: tool distance for ``linear``, joint-space distance for ``joint``), the
+    configuration ``qLimit`` (rad); the controller brings it to rest before that point, and
+    holds it (latched until ``resume``) once ``ttl`` s pass without a renewal.  A new authority
+    for the same command replaces the last (extension, renewal)."""
+
+    op: Literal["setMovementAuthority"] = "setMovementAuthority"
+    cmdId: Label
+    limit: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0.0, le=1.0)]
+    qLimit: JointPos
+    ttl: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0.0, le=60.0)]
+
+
 # --- ManipulatorCommonInterface_Common
 
 
@@ -630,7 +645,14 @@ class GoHome(RequestBase):
     op: Literal["goHome"] = "goHome"
 
 
-EXTENSION_REQUESTS: tuple[type[RequestBase], ...] = (Hello, TaskBegin, TaskEnd, Dwell, GetStatus)
+EXTENSION_REQUESTS: tuple[type[RequestBase], ...] = (
+    Hello,
+    TaskBegin,
+    TaskEnd,
+    Dwell,
+    GetStatus,
+    SetMovementAuthority,
+)
 COMMON_REQUESTS: tuple[type[RequestBase], ...] = (
     ClearAlarms,
     GetActiveAlarm,
@@ -686,6 +708,7 @@ Request = Annotated[
     | TaskEnd
     | Dwell
     | GetStatus
+    | SetMovementAuthority
     | ClearAlarms
     | GetActiveAlarm
     | GetFeedbackPosJoint
@@ -763,6 +786,8 @@ MOTION_OPS: frozenset[str] = frozenset(
 
 PLANNER_NOT_IMPLEMENTED: frozenset[str] = frozenset(
     {
+        # a controller operation: the planner sends it to controllers, applications do not
+        "setMovementAuthority",
         # paths other than PTP: the planner's path models (and so its reservations) are PTP only
         "moveLinearCartesianAbs",
         "moveLinearCartesianRel",

@@ -97,7 +97,8 @@ DEFAULT_START_SEEDS: tuple[tuple[float, ...], ...] = (
 """IK seeds (rad) for start poses of 6R arms reaching forward and down, tried in order."""
 
 _OWNER_OPS = frozenset(
-    {"servoON", "servoOFF", "pause", "resume", "stop", "clearAlarms"} | m.MOTION_OPS
+    {"servoON", "servoOFF", "pause", "resume", "stop", "clearAlarms", "setMovementAuthority"}
+    | m.MOTION_OPS
 )
 """Ops only the arm's owner (its application session) may send."""
 _MOTION_REQUESTS = (
@@ -639,6 +640,9 @@ class SimServer:
         if isinstance(req, m.Resume):
             ctrl.resume()
             log.info("t = %.2f s: %s resumed", self.sim_time, ep.arm)
+            return m.Reply.ok(req.id)
+        if isinstance(req, m.SetMovementAuthority):
+            ctrl.authorize(req.cmdId, req.limit, self.sim_time + req.ttl)
             return m.Reply.ok(req.id)
         if isinstance(req, m.Stop):
             discarded = ctrl.stop()

@@ -28,7 +28,7 @@ from cospace.robots.cell import CellConfig, CellFileError, load_cell
 from cospace.server.cli.args import add_cell_option
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
 from cospace.server.cli.serve_cmd import run_loop
-from cospace.server.core.methods import DAEMON_METHOD_NAMES
+from cospace.server.core.methods import METHOD_NAMES
 from cospace.server.daemon.logs import setup_logging
 from cospace.server.daemon.service import PlannerDaemon
 
@@ -237,7 +237,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     add_cell_option(p)
     p.add_argument(
         "--method",
-        choices=DAEMON_METHOD_NAMES,
+        choices=METHOD_NAMES,
         default="allocation",
         help="release method (default allocation)",
     )

@@ -11,7 +11,7 @@ import sys
 from cospace.robots.cell import CellFileError, load_cell
 from cospace.server.cli.args import cell_argument
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL, EXIT_OK
-from cospace.server.core.methods import DAEMON_METHOD_NAMES
+from cospace.server.core.methods import METHOD_NAMES
 from cospace.server.daemon.journal import JournalError
 from cospace.server.daemon.logs import setup_logging
 from cospace.server.daemon.service import ConfigurationError, PlannerDaemon, parse_endpoint
@@ -95,7 +95,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     p.add_argument(
         "--method",
-        choices=DAEMON_METHOD_NAMES,
+        choices=METHOD_NAMES,
         default=None,
         help="release method (default: the cell's)",
     )

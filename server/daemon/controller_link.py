@@ -252,6 +252,35 @@ class ControllerLink:
         fut.add_done_callback(self._command_reply(cmd.id))
         self._write(req)
 
+    def send_control(self, req: m.RequestBase) -> None:
+        """Send a control request (``pause``, ``resume``, ``stop``, ``setMovementAuthority``)
+        without waiting.  One that cannot be sent or is refused is logged; a refused or unsent
+        authority or resume leaves the arm held or unauthorised, which fails closed, and a
+        refused hold or stop is an error the planner's own stop guard cannot repair."""
+        if not self.connected or self._writer is None:
+            log.warning("%s: %s not sent: controller not connected", self.arm, req.op)
+            return
+        fut: asyncio.Future[m.Reply] = asyncio.get_running_loop().create_future()
+        key = str(req.id)
+        self._pending[key] = fut
+
+        def done(f: asyncio.Future[m.Reply]) -> None:
+            self._pending.pop(key, None)
+            if f.cancelled() or f.exception() is not None:
+                return
+            reply = f.result()
+            if reply.rc != ReturnId.OK:
+                level = logging.ERROR if req.op in ("pause", "stop") else logging.WARNING
+                why = reply.error.reason if reply.error else reply.code
+                log.log(level, "%s: controller refused %s: %s", self.arm, req.op, why)
+
+        fut.add_done_callback(done)
+        self._write(req)
+
+    def new_request_id(self, kind: str) -> str:
+        """A fresh id for a request the daemon sends on this link."""
+        return self._new_id(kind)
+
     def _command_reply(self, cmd_id: str) -> Callable[[asyncio.Future[m.Reply]], None]:
         def done(fut: asyncio.Future[m.Reply]) -> None:
             self._pending.pop(cmd_id, None)

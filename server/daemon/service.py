@@ -36,7 +36,16 @@ from cospace.protocol.convert import event_to_wire, position_event
 from cospace.protocol.framing import encode
 from cospace.robots.cell import CellConfig
 from cospace.server.core.cell_model import CellModel
-from cospace.server.core.events import Action, Notify, PlannerEvent, Release
+from cospace.server.core.events import (
+    Action,
+    Authorize,
+    Hold,
+    Notify,
+    PlannerEvent,
+    Release,
+    Resume,
+    Stop,
+)
 from cospace.server.core.methods import make_method
 from cospace.server.core.planner import Planner
 from cospace.server.daemon.admission import Admission
@@ -254,6 +263,31 @@ class PlannerDaemon:
                 self.links[act.arm].send_command(act.command)
             elif isinstance(act, Notify):
                 self.publish(act.arm, act.event)
+            elif isinstance(act, Authorize):
+                link = self.links[act.arm]
+                link.send_control(
+                    m.SetMovementAuthority(
+                        id=link.new_request_id("auth"),
+                        cmdId=act.cmd_id,
+                        limit=act.limit,
+                        qLimit=act.q_limit,
+                        ttl=max(act.expires - self.now(), 1e-3),
+                    )
+                )
+            elif isinstance(act, Hold | Resume | Stop):
+                link = self.links[act.arm]
+                kind = type(act).__name__.lower()
+                rid = link.new_request_id(kind)
+                req: m.RequestBase
+                if isinstance(act, Hold):
+                    req, why = m.Pause(id=rid), act.why
+                elif isinstance(act, Stop):
+                    req, why = m.Stop(id=rid), act.why
+                else:
+                    req, why = m.Resume(id=rid), ""
+                log.info("%s %s %s", kind, act.arm, why)
+                self.audit(kind, arm=act.arm, reason=why)
+                link.send_control(req)
 
     def publish(self, arm: str, event: PlannerEvent) -> None:
         """Send a planner event to ``arm``'s application and to observers."""

@@ -712,6 +712,8 @@ def _not_implemented_reason(op: str) -> str:
         why = "it would change the cell model the planner was built from"
     elif op == "setHome":
         why = "home is in the cell file"
+    elif op == "setMovementAuthority":
+        why = "it is a controller operation, which the planner itself sends to controllers"
     else:
         why = "it would change the motion the planner predicts"
     return f"{op} is not supported by the planner: {why}"

@@ -4,11 +4,13 @@ emulated controllers; ground truth sees no collision and every command is done."
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 
 import pytest
 
 from cospace.clients.client import Client
 from cospace.clients.scenarios.table3 import table3_program
+from cospace.server.core.methods import Guarded
 
 from .conftest import Rig
 
@@ -54,4 +56,27 @@ async def test_table3_twice_both_arms_no_collision(rig: Rig) -> None:
     assert await rec.settled(ignore={e for _ids, ends in ids for e in ends}) == {}
     # the planner coordinated: at least one arm had to wait for the shared middle (C12/C22)
     assert rec.of("waiting") or any(e.origin != "app" for e in rec.of("started"))
+    assert rig.d.planner.check_invariants() == []
+
+
+async def test_table3_twice_guarded_over_sockets(rig_factory: Callable[..., Rig]) -> None:
+    """Method ``guarded`` through the daemon: movement authorities, holds and resumes go to the
+    simulator as ``setMovementAuthority`` / ``pause`` / ``resume``; no collision, every command
+    done, at least one guarded release, no authority ever passed."""
+    rig = await rig_factory(method="guarded").start()
+    rec = await rig.recorder()
+    apps = [await rig.app(arm) for arm in ("arm1", "arm2")]
+    ids = await asyncio.wait_for(
+        asyncio.gather(*(run_program(c, c.arm or "", 2) for c in apps)), 60.0
+    )
+    method = rig.d.planner.method
+    assert isinstance(method, Guarded) and method.guard_stats.guarded_releases >= 1
+    assert rig.sim is not None
+    overrun = max(c.max_overrun for c in rig.sim.sim.arm_controllers.values())
+    summary = await rig.sim.stop()
+    assert summary["collisions"] == 0, summary
+    assert overrun <= 1e-6
+    for arm, (arm_ids, _ends) in zip(("arm1", "arm2"), ids, strict=True):
+        assert [e.cmd for e in rec.of("done", arm)] == arm_ids
+        assert not rec.of("failed", arm) and not rec.of("rejected", arm)
     assert rig.d.planner.check_invariants() == []

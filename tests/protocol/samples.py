@@ -29,6 +29,12 @@ REQUEST_ARGS: dict[str, dict[str, Any]] = {
     "taskEnd": {"task": "serve-1"},
     "dwell": {"seconds": 0.5},
     "getStatus": {},
+    "setMovementAuthority": {
+        "cmdId": "arm2-1",
+        "limit": 0.36,
+        "qLimit": (0.52, 0.31, -0.21, 0.0, -1.1, 0.55),
+        "ttl": 1.0,
+    },
     "clearAlarms": {},
     "getActiveAlarm": {},
     "getFeedbackPosJoint": {},

@@ -23,9 +23,6 @@ from cospace.server.core.methods.none import NoAvoidance
 from cospace.server.core.methods.timed import Timed
 
 METHOD_NAMES = ("none", "interlock", "allocation", "lookahead", "timed", "guarded")
-DAEMON_METHOD_NAMES = ("none", "interlock", "allocation", "lookahead", "timed")
-"""The methods the daemon can run: ``guarded`` needs movement authorities and holds on the
-controller link, which are not on the wire yet (issue 15)."""
 
 
 def make_method(name: str) -> Method:
@@ -46,7 +43,6 @@ def make_method(name: str) -> Method:
 
 
 __all__ = [
-    "DAEMON_METHOD_NAMES",
     "METHOD_NAMES",
     "Allocation",
     "Decision",
