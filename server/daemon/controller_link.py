@@ -257,8 +257,9 @@ class ControllerLink:
         without waiting.  One that cannot be sent or is refused is logged; a refused or unsent
         authority or resume leaves the arm held or unauthorised, which fails closed, and a
         refused hold or stop is an error the planner's own stop guard cannot repair."""
+        op = str(getattr(req, "op", type(req).__name__))
         if not self.connected or self._writer is None:
-            log.warning("%s: %s not sent: controller not connected", self.arm, req.op)
+            log.warning("%s: %s not sent: controller not connected", self.arm, op)
             return
         fut: asyncio.Future[m.Reply] = asyncio.get_running_loop().create_future()
         key = str(req.id)
@@ -270,9 +271,9 @@ class ControllerLink:
                 return
             reply = f.result()
             if reply.rc != ReturnId.OK:
-                level = logging.ERROR if req.op in ("pause", "stop") else logging.WARNING
+                level = logging.ERROR if op in ("pause", "stop") else logging.WARNING
                 why = reply.error.reason if reply.error else reply.code
-                log.log(level, "%s: controller refused %s: %s", self.arm, req.op, why)
+                log.log(level, "%s: controller refused %s: %s", self.arm, op, why)
 
         fut.add_done_callback(done)
         self._write(req)
