@@ -35,6 +35,8 @@ async def serve(daemon: PlannerDaemon) -> None:
     for sig in (signal.SIGTERM, signal.SIGINT):
         with contextlib.suppress(NotImplementedError):
             loop.add_signal_handler(sig, stop.set)
+    with contextlib.suppress(NotImplementedError):  # operators and soak runs: loop health
+        loop.add_signal_handler(signal.SIGUSR1, daemon.log_health)
     await stop.wait()
     await daemon.shutdown()
 
@@ -84,7 +86,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="run the planner daemon for a cell",
         description="Run the planner daemon: listen for applications and observers (MLI JSON "
         "lines, docs/protocol.md), connect to every arm's controller, and release each "
-        "application's commands when they cannot collide. Stops in tiers on SIGINT/SIGTERM.",
+        "application's commands when they cannot collide. Stops in tiers on SIGINT/SIGTERM; "
+        "on SIGUSR1 logs its loop health (asyncio tasks, open sessions).",
     )
     p.add_argument(
         "--cell",

@@ -4,7 +4,8 @@ controller faults (:mod:`cospace.server.harness.faults`); ``cospace verify tcp``
 faults over loopback TCP, the daemon and simulator as real processes for SIGKILL
 (:mod:`cospace.server.harness.tcp_faults`); ``cospace verify hostile``: classes of attack by local
 processes on a live simulator + daemon while an application moves its arm
-(:mod:`cospace.server.harness.hostile`).  Exit code 0 when no scenario failed (with
+(:mod:`cospace.server.harness.hostile`); ``cospace verify soak``: all of it together for M
+minutes (:mod:`cospace.server.harness.soak`).  Exit code 0 when no scenario failed (with
 ``--no-avoidance``: when collisions were seen, i.e. the check itself can fail), 1 otherwise."""
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from cospace.robots.cell import CellFileError, load_cell
 from cospace.server.cli.args import PAPER_CELL, cell_argument
 from cospace.server.cli.cell_cmd import EXIT_BAD_CELL
 from cospace.server.core.methods import METHOD_NAMES
-from cospace.server.harness import hostile, tcp_faults
+from cospace.server.harness import hostile, soak, tcp_faults
 from cospace.server.harness.faults import all_kept, fault_matrix, format_table
 from cospace.server.harness.verify import VerifyReport, verify_random
 
@@ -150,6 +151,29 @@ def run_hostile(args: argparse.Namespace) -> int:
     return 0 if report["ok"] else 1
 
 
+def run_soak(args: argparse.Namespace) -> int:
+    """Entry of ``cospace verify soak``: exit 0 when every criterion held (RSS growth < 10 MiB,
+    fds, tasks and sessions back to their baseline, every accepted command ended, 0 collisions,
+    no traceback in the daemon's log, every cut link reconnected)."""
+    try:
+        load_cell(args.cell)
+    except CellFileError as err:
+        print(f"cospace verify: {err}", file=sys.stderr)
+        return EXIT_BAD_CELL
+    if args.minutes <= 0:
+        print("cospace verify: --minutes must be positive", file=sys.stderr)
+        return 2
+    plan = soak.soak_plan(args.minutes, args.speed)
+    with tempfile.TemporaryDirectory(prefix="cospace-verify-soak-") as tmp:
+        work = Path(args.workdir) if args.workdir is not None else Path(tmp)
+        report = asyncio.run(soak.soak_run(str(args.cell), work, plan))
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(soak.format_report(report))
+    return 0 if report["ok"] else 1
+
+
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``verify random``."""
     p = subparsers.add_parser(
@@ -275,3 +299,37 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     h.add_argument("--workdir", default=None, help="keep the daemon's and simulator's logs here")
     h.add_argument("--json", action="store_true", help="print one JSON object")
     h.set_defaults(func=run_hostile)
+    s = sub.add_parser(
+        "soak",
+        help="applications, observers, hostile clients and controller faults together for M "
+        "minutes",
+        description="Start `cospace sim` and `cospace serve` on loopback (the daemon dials the "
+        "controllers through relays that can cut them) and run for M minutes: both arms' "
+        "applications moving through Table 3 (arm2's leaving with commands queued now and "
+        "then), watching and querying observers, the hostile attacks in turn at a lower "
+        "intensity, a controller link cut and restored periodically. Samples the daemon's RSS, "
+        "open fds and asyncio tasks; exit 1 if any criterion failed (docs/faults.md).",
+    )
+    s.add_argument(
+        "--cell",
+        type=cell_argument,
+        default=PAPER_CELL,
+        metavar="FILE",
+        help="cell file or shipped cell name (default: paper)",
+    )
+    s.add_argument(
+        "--minutes",
+        type=float,
+        default=10.0,
+        metavar="M",
+        help="minutes of load (default 10; under 2 every period shrinks)",
+    )
+    s.add_argument(
+        "--speed",
+        type=float,
+        default=None,
+        help="sim (and planner) seconds per wall second (default 1, under 2 min 6)",
+    )
+    s.add_argument("--workdir", default=None, help="keep the daemon's and simulator's logs here")
+    s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.set_defaults(func=run_soak)

@@ -42,6 +42,7 @@ from cospace.server.core.planner import Planner
 from cospace.server.daemon.admission import Admission
 from cospace.server.daemon.audit import AuditLog
 from cospace.server.daemon.controller_link import ControllerLink
+from cospace.server.daemon.health import LoopHealth, loop_health
 from cospace.server.daemon.journal import CommandJournal
 from cospace.server.daemon.recovery import DaemonState
 
@@ -200,6 +201,12 @@ class PlannerDaemon:
             self.host,
             self.port,
         )
+
+    def log_health(self) -> LoopHealth:
+        """Log (and return) the loop's task and session counts (SIGUSR1 of ``cospace serve``)."""
+        health = loop_health(len(self.sessions))
+        log.info("%s", health.line())
+        return health
 
     async def _ticker(self) -> None:
         period = self.config.network.tick_period_s / self.time_scale

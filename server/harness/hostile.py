@@ -43,6 +43,7 @@ import signal
 import statistics
 import sys
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -317,8 +318,12 @@ def _criteria(name: str, legit: Legit, links_ok: bool, rss_growth: int, fds: tup
 class Cell:
     """``cospace sim`` + ``cospace serve`` as child processes on free loopback ports."""
 
-    def __init__(self, cell: str, workdir: Path, speed: float) -> None:
+    def __init__(self, cell: str, workdir: Path, speed: float,
+                 relay: Callable[[str, int], Awaitable[int]] | None = None) -> None:  # fmt: skip
         self.cell = cell
+        self.relay = relay
+        """``relay(arm, sim_port)`` -> the port the daemon dials for ``arm`` instead (a proxy
+        that can cut the controller link, :mod:`cospace.server.harness.soak_relay`)."""
         self.workdir = workdir
         self.speed = speed
         self.port = 0
@@ -348,7 +353,8 @@ class Cell:
         args = ["serve", "--cell", self.cell, "--host", HOST, "--port", str(self.port),
                 "--time-scale", str(self.speed)]  # fmt: skip
         for arm, p in ports.items():
-            args += ["--controller", f"{arm}=127.0.0.1:{p}"]
+            dial = p if self.relay is None else await self.relay(arm, p)
+            args += ["--controller", f"{arm}=127.0.0.1:{dial}"]
         self.serve = Proc(args, self.log)
         await self.serve.start()
         await self.serve.wait_log("start-up complete")
@@ -382,8 +388,10 @@ def _log_lines(path: Path, start: int) -> tuple[list[str], int]:
     return data[start:].decode(errors="replace").splitlines(), len(data)
 
 
-async def _run_attacker(name: str, port: int, plan: Plan, credential: str | None,
+async def run_attacker(name: str, port: int, plan: Plan, credential: str | None,
                         timeout: float) -> dict[str, Any]:  # fmt: skip
+    """Run attack ``name`` in a child process (:mod:`~cospace.server.harness.hostile_attacks`);
+    what it printed (or ``{"error": ...}``)."""
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "cospace.server.harness.hostile_attacks", "--attack", name,
         "--port", str(port), "--plan", json.dumps(asdict(plan)),
@@ -422,7 +430,7 @@ async def run_attack(cell: Cell, bench: Bench, name: str, plan: Plan) -> AttackR
     stop = asyncio.Event()
     legit_task = asyncio.get_running_loop().create_task(bench.during(stop))
     t0 = time.monotonic()
-    attacker = await _run_attacker(
+    attacker = await run_attacker(
         name, cell.port, plan, bench.config.network.observer_credential,
         timeout=_duration(name, plan) + 120.0,
     )  # fmt: skip
@@ -541,9 +549,11 @@ __all__ = [
     "FULL",
     "QUICK",
     "AttackResult",
+    "Cell",
     "Plan",
     "format_report",
     "hostile_run",
     "open_fds",
     "rss_kb",
+    "run_attacker",
 ]
