@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import os
 import signal
 import statistics
@@ -60,6 +61,10 @@ SOAK_ATTACKS = Plan(
 )
 """The hostile harness's attacks at a lower intensity (its full run: 3 flooders 20 s, 64 idle
 sockets 15 s, 500 connects, 8 non-readers 10 s)."""
+SHORT_ATTACKS = dataclasses.replace(
+    SOAK_ATTACKS, flood_s=1.0, idle_s=1.0, storm_connections=50, non_reader_s=1.0, malformed_s=0.5
+)
+"""The same for runs under two minutes (tests): every class runs within about 10 s."""
 RECONNECT_TIMEOUT_S = 30.0
 """Wall seconds the daemon has to redial a restored controller link."""
 
@@ -77,6 +82,7 @@ class SoakPlan:
     attack_gap_s: float = 5.0
     query_every_s: float = 0.5
     settle_s: float = 60.0
+    attacks: Plan = SOAK_ATTACKS
 
 
 def soak_plan(minutes: float, speed: float | None = None) -> SoakPlan:
@@ -87,11 +93,12 @@ def soak_plan(minutes: float, speed: float | None = None) -> SoakPlan:
             minutes,
             speed if speed is not None else 6.0,
             sample_every_s=2.0,
-            cut_every_s=6.0,
+            cut_every_s=5.0,
             cut_s=1.0,
             disconnect_every_s=5.0,
             attack_gap_s=0.5,
             settle_s=20.0,
+            attacks=SHORT_ATTACKS,
         )
     return SoakPlan(minutes, speed if speed is not None else 1.0)
 
@@ -178,12 +185,12 @@ async def link_faults(relays: dict[str, LinkRelay], monitor: Client, plan: SoakP
 
 async def attacks(port: int, credential: str | None, plan: SoakPlan, stop: asyncio.Event,
                   out: dict[str, Any]) -> None:  # fmt: skip
-    """The hostile harness's attack classes in turn at :data:`SOAK_ATTACKS`, until ``stop``."""
+    """The hostile harness's attack classes in turn at ``plan.attacks``, until ``stop``."""
     i = 0
     while not stop.is_set():
         name = ATTACKS[i % len(ATTACKS)]
         i += 1
-        res = await run_attacker(name, port, SOAK_ATTACKS, credential, timeout=120.0)
+        res = await run_attacker(name, port, plan.attacks, credential, timeout=120.0)
         row = out["runs"].setdefault(name, {"runs": 0, "closed_silently": 0})
         row["runs"] += 1
         row["closed_silently"] += int(res.get("seen", {}).get("closed_silently", 0))
@@ -264,14 +271,16 @@ async def soak_run(cell: str, workdir: Path, plan: SoakPlan) -> dict[str, Any]:
     report: dict[str, Any] = {
         "cell": config.name,
         "plan": asdict(plan),
-        "attack_plan": asdict(SOAK_ATTACKS),
         "commands": load.ledger.as_json(),
         "applications": {
             "rounds": dict(load.rounds),
             "task_markers": dict(load.task_markers),
             "disconnects_with_queue": load.disconnects,
         },
-        "observers": {name: {"events": c.events} for name, c in load.watchers.items()}
+        "observers": {
+            name: {"events": c.events, "dropped_events": c.dropped}
+            for name, c in load.watchers.items()
+        }
         | {
             name: {
                 "queries_ok": c.queries_ok,
@@ -352,8 +361,8 @@ def criteria(r: dict[str, Any]) -> list[str]:
             problems.append(f"{arm}'s application completed no move")
     problems += [f"ledger: {p}" for p in r["ledger_problems"]]
     for name, o in r["observers"].items():
-        if name.startswith("watch") and o["events"] == 0:
-            problems.append(f"observer {name} got no event")
+        if name.startswith("watch") and (o["events"] == 0 or o["dropped_events"]):
+            problems.append(f"observer {name}: {o['events']} events, {o['dropped_events']} dropped")
         if name.startswith("query") and (o["queries_failed"] or not o["queries_ok"]):
             problems.append(f"observer {name}: {o['queries_failed']} queries failed {o['errors']}")
     if r["applications"]["disconnects_with_queue"] == 0:

@@ -107,6 +107,8 @@ class Counts:
     queries_failed: int = 0
     latency_s: list[float] = field(default_factory=list)
     links_down_polls: int = 0
+    dropped: int = 0
+    """Events the client dropped (its stream full: the watcher fell behind)."""
     errors: list[str] = field(default_factory=list)
 
 
@@ -170,6 +172,7 @@ class Load:
     async def _watch(self, c: Client, counts: Counts, keep: bool) -> None:
         async for ev in c.events(backlog=False, maxlen=100_000):
             counts.events += 1
+            counts.dropped = c.dropped_events
             if keep:
                 self.events.append((time.monotonic(), ev))
 
