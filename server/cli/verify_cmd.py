@@ -181,7 +181,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="randomised ground-truth verification",
         description="Check the planner against ground truth: random command streams (random), "
         "feedback-link faults in the lockstep simulator (faults), faults over loopback TCP "
-        "with real processes (tcp).",
+        "with real processes (tcp), attacks by local processes (hostile), and all of it "
+        "together for minutes (soak).",
     )
     sub = p.add_subparsers(dest="verify_command", required=True, metavar="KIND")
     r = sub.add_parser(
@@ -279,7 +280,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "controller links stayed up, the daemon's RSS and open fds. Exit 1 if any criterion "
         "failed.",
     )
-    h.add_argument("--cell", type=cell_argument, default=PAPER_CELL, metavar="FILE")
+    h.add_argument(
+        "--cell",
+        type=cell_argument,
+        default=PAPER_CELL,
+        metavar="FILE",
+        help="cell file or shipped cell name (default: paper)",
+    )
     h.add_argument(
         "--quick", action="store_true", help="a few seconds per attack, fewer sockets (tests)"
     )
