@@ -144,12 +144,15 @@ def slope_per_min(xs: list[float], ys: list[float]) -> float | None:
 
 
 def _series(samples: list[Sample], name: str) -> dict[str, Any]:
+    """First (load started), last (load gone, settled), max, and the slope under load (every
+    sample but the last)."""
     ys = [float(getattr(s, name)) for s in samples]
+    loaded = samples[:-1]
     return {
         "first": int(ys[0]),
         "last": int(ys[-1]),
         "max": int(max(ys)),
-        "slope_per_min": slope_per_min([s.t_s for s in samples], ys),
+        "slope_per_min": slope_per_min([s.t_s for s in loaded], ys[: len(loaded)]),
     }
 
 
@@ -395,7 +398,7 @@ def format_report(r: dict[str, Any]) -> str:
     ]
     if r.get("rss_kb"):
         lines += [
-            "| daemon | baseline | first | last | max | slope /min |",
+            "| daemon | baseline | first | last | max | slope /min under load |",
             "|---|---|---|---|---|---|",
         ]
         for key, base in (
