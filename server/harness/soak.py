@@ -40,7 +40,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from cospace.clients.client import Client, connect
+from cospace.clients.client import Client, ClientError, connect
 from cospace.robots.cell import load_cell
 from cospace.server.daemon.health import parse_health
 from cospace.server.harness.hostile import RSS_BOUND_KB, Cell, open_fds, rss_kb, run_attacker
@@ -175,9 +175,13 @@ async def link_faults(relays: dict[str, LinkRelay], monitor: Client, plan: SoakP
         relays[arm].restore()
         t0 = time.monotonic()
         while True:
-            status = await monitor.getStatus()
-            if all(a.connected for a in status.arms if a.arm == arm) and relays[arm].open_pairs:
-                break
+            try:
+                status = await monitor.getStatus()
+            except (ClientError, ConnectionError, TimeoutError) as err:
+                out["monitor_errors"].append(f"{type(err).__name__}: {err}"[:120])
+            else:
+                if relays[arm].open_pairs and all(a.connected for a in status.arms if a.arm == arm):
+                    break
             if time.monotonic() - t0 > RECONNECT_TIMEOUT_S:
                 out["not_reconnected"].append(f"{arm} at cut {k}")
                 break
@@ -228,7 +232,12 @@ async def soak_run(cell: str, workdir: Path, plan: SoakPlan) -> dict[str, Any]:
     live = Cell(cell, workdir, plan.speed, relay=relay)
     t0 = time.monotonic()
     samples: list[Sample] = []
-    faults: dict[str, Any] = {"cuts": {}, "reconnect_s": [], "not_reconnected": []}
+    faults: dict[str, Any] = {
+        "cuts": {},
+        "reconnect_s": [],
+        "not_reconnected": [],
+        "monitor_errors": [],
+    }
     hostile: dict[str, Any] = {"runs": {}, "errors": []}
     extra: dict[str, Any] = {}
     load = Load(
@@ -251,9 +260,10 @@ async def soak_run(cell: str, workdir: Path, plan: SoakPlan) -> dict[str, Any]:
             loop.create_task(attacks(live.port, cred, plan, stop, hostile)),
         ]
         samples.append(await sample(live, t0))
+        t_load = time.monotonic()
         await asyncio.sleep(plan.minutes * 60.0)
         stop.set()
-        load_s = time.monotonic() - t0
+        load_s = time.monotonic() - t_load
         await asyncio.gather(*side, *apps)
         for r in relays.values():
             r.restore()
@@ -372,6 +382,10 @@ def criteria(r: dict[str, Any]) -> list[str]:
         problems.append("no application left with commands queued")
     if not r["link_faults"]["cuts"]:
         problems.append("no controller link was cut")
+    if r["link_faults"]["monitor_errors"]:
+        problems.append(
+            f"fault monitor's getStatus failed: {r['link_faults']['monitor_errors'][:2]}"
+        )
     for what in r["link_faults"]["not_reconnected"]:
         problems.append(f"controller link not reconnected within {RECONNECT_TIMEOUT_S:g} s: {what}")
     if not r["hostile"]["runs"]:
