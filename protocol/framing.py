@@ -387,7 +387,12 @@ def _from_validation(err: ValidationError, re_: RequestId | None, tagged: bool) 
 
 def _request_id(obj: dict[str, Any], key: str) -> RequestId | None:
     """The id in ``obj[key]`` if it is a usable one (for error replies), else None."""
-    x = obj.get(key)
+    return usable_request_id(obj.get(key))
+
+
+def usable_request_id(x: object) -> RequestId | None:
+    """``x`` if it is a request id a reply may carry (an int within ±(2^53 - 1), or 1 to
+    ``MAX_ID`` printable characters), else None."""
     if isinstance(x, bool):
         return None
     if isinstance(x, int) and -MAX_SAFE_INT <= x <= MAX_SAFE_INT:

@@ -40,8 +40,7 @@ from cospace.protocol.convert import (
     to_command,
 )
 from cospace.protocol.errors import LineTooLong, ProtocolError
-from cospace.protocol.framing import LineDecoder, decode_request, encode
-from cospace.protocol.limits import MAX_ID, MAX_SAFE_INT
+from cospace.protocol.framing import LineDecoder, decode_request, encode, usable_request_id
 from cospace.server.core.events import Accepted, Notify, Rejected
 from cospace.server.core.planner import MAX_QUEUE
 from cospace.server.daemon.journal import Entry, JournalError
@@ -647,18 +646,7 @@ def quick_refusal(wire_id: object, rc: ReturnId, reason: str, field: str | None 
     if parts is None:
         head, _, tail = encode(m.Reply.fail(0, rc, reason, field=field)).partition(b'"re":0,')
         parts = _TEMPLATES[key] = (head + b'"re":', b"," + tail)
-    return parts[0] + json.dumps(_usable_id(wire_id)).encode() + parts[1]
-
-
-def _usable_id(x: object) -> int | str | None:
-    """``x`` if it is a request id a reply may carry, else None."""
-    if isinstance(x, bool):
-        return None
-    if isinstance(x, int) and -MAX_SAFE_INT <= x <= MAX_SAFE_INT:
-        return x
-    if isinstance(x, str) and 0 < len(x) <= MAX_ID and x.isprintable():
-        return x
-    return None
+    return parts[0] + json.dumps(usable_request_id(wire_id)).encode() + parts[1]
 
 
 def _peek_id(line: bytes) -> object:
