@@ -71,11 +71,6 @@ stalled planner's arm is held within about a second."""
 RESUME_HYSTERESIS_S = 0.1
 """A held arm is resumed only once the limit lies this much travel at full speed (s) beyond
 where a hold would be needed again: no hold/resume chatter at every report."""
-MIN_ENTRY_M = 0.0
-"""Free prefix (m or rad of path) a guarded release needs.  None: a motion released with a
-limit closer than its stop envelope is held at once (in the same call that releases it) and
-starts when the leaving arm has freed enough; meanwhile its controller has accepted it, so
-the command overhead is spent while waiting."""
 
 
 @dataclass
@@ -187,16 +182,14 @@ class Guarded(Timed):
     ) -> IntArray | None:
         """The elements to reserve for a guarded release of ``sweep``, or None."""
         p = self.planner
-        if p.cell.config.arms[rec.index].stop is None:
-            return None
         owners = np.unique(p.table.owner[sweep.elements[blocked]])
         for b in owners:
             other = p.arms[int(b)]
             if not self._leaving(other, sweep):
                 return None
-        first = int(sweep.first_segment[blocked].min())
-        if float(sweep.s[first]) * self._path_length(sweep) < MIN_ENTRY_M:
-            return None
+        # no minimum free prefix: a motion whose limit is within its stop envelope is released
+        # held (the hold goes with the release) and starts once the leaving arm has freed
+        # enough; meanwhile its controller has accepted it and spends the command overhead
         return sweep.elements[~blocked]
 
     def _leaving(self, other: ArmRecord, sweep: PathSweep) -> bool:
