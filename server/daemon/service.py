@@ -45,6 +45,7 @@ from cospace.server.daemon.controller_link import ControllerLink
 from cospace.server.daemon.daemon_core import DaemonCore
 from cospace.server.daemon.health import LoopHealth, loop_health
 from cospace.server.daemon.journal import CommandJournal
+from cospace.server.daemon.observer_queue import ObserverQueue
 from cospace.server.daemon.outputs import (
     Audit,
     CloseClient,
@@ -156,6 +157,8 @@ class PlannerDaemon:
             self.metrics = DaemonMetrics(self.core)
         self.connections: dict[int, ClientConnection] = {}
         """Open client connections by session number."""
+        self.observer_lines = ObserverQueue()
+        """Observers' lines, handed to the core a bounded slice per loop turn (motion first)."""
         self.lingering = 0
         """Closed connections still dropping their client's input (see
         :meth:`ClientConnection.finish`)."""
@@ -287,6 +290,7 @@ class PlannerDaemon:
             await asyncio.sleep(0.02)
         # tier 4: close
         self.carry_out(self.core.close_all(self.now(), "shutting_down", "daemon stopping"))
+        await self.observer_lines.close()
         if self._tick_task is not None:
             self._tick_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):

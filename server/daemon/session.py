@@ -7,9 +7,10 @@ what needs the socket:
 
 - reading: lines are cut with the size limit (an over-long line is answered and ends the
   session); one read (at most :data:`READ_CHUNK` bytes) is handled per loop turn, and an
-  observer's lines are handed to the core at most :data:`OBSERVER_LINES_PER_TURN` at a time,
-  so that no client — least of all an observer flooding queries — holds the loop while
-  application commands and controller reports wait (motion first);
+  observer's lines are handed to the core by the daemon's
+  :class:`~cospace.server.daemon.observer_queue.ObserverQueue`, a bounded slice of work per
+  loop turn, so that no client — least of all observers streaming queries — holds the loop
+  while application commands and controller reports wait (motion first);
 - writing: a client that does not read its events is disconnected once its send buffer passes
   :data:`MAX_SEND_BUFFER`, so a slow client can never stall the planner;
 - closing: a session closed while its client was still sending lingers (half-closed, dropping
@@ -36,10 +37,6 @@ MAX_SEND_BUFFER = 1 << 20
 """Bytes a client may leave unread before it is disconnected (1 MiB)."""
 READ_CHUNK = 1 << 16
 """Bytes read from a client at a time (one read per loop turn)."""
-OBSERVER_LINES_PER_TURN = 32
-"""Lines of an observer handed to the core before the loop turns: a 64 KiB read holds up to
-some 1000 short queries, each costing the core a parse and a reply (about 20 us), which would
-hold the loop for tens of ms while feedback and motion commands wait."""
 LINGER_S = 1.0
 """Wall seconds a session closed while its client was still sending (a line over the limit,
 too many requests before hello) goes on reading and dropping input, so that the reason reaches
@@ -67,6 +64,7 @@ class ClientConnection:
         self.reader = reader
         self.writer = writer
         self._closed = False
+        self._ended = False
         self._linger = False
 
     @property
@@ -146,41 +144,43 @@ class ClientConnection:
                     n += len(data)
 
     # -------------------------------------------------------------------- loop
-    async def run(self) -> None:
-        """Read and hand lines to the core until the client leaves or the core closes it."""
+    def _handle(self, item: bytes | LineTooLong) -> bool:
+        """Hand one line (or an over-long one's refusal) to the core and carry out what it
+        returns; False once this connection is closed."""
         d = self.daemon
-        core = d.core
+        if self._closed:
+            return False
+        if isinstance(item, LineTooLong):
+            self._ended = True  # the core answered and closed it: read no more
+            d.carry_out(d.core.line_too_long(self.number, item.reply(), item.reason, d.now()))
+            return False
+        if d.metrics is None:
+            d.carry_out(d.core.receive_line(self.number, item, d.now()))
+        else:
+            role = self.role
+            t0 = time.perf_counter()
+            d.carry_out(d.core.receive_line(self.number, item, d.now()))
+            d.metrics.observe_request(role, time.perf_counter() - t0)
+        return not self._closed
+
+    async def run(self) -> None:
+        """Read and hand lines to the core until the client leaves or the core closes it; an
+        observer's lines go through the daemon's :class:`ObserverQueue` (motion first)."""
+        d = self.daemon
         decoder = LineDecoder(max_line=d.config.network.max_line_bytes)
         try:
             while not self._closed:
                 data = await self.reader.read(READ_CHUNK)
                 if not data:
                     break
+                items = decoder.feed(data)
                 if self.role == "observer":
-                    # motion first: whatever became ready with this read (an application's
-                    # command, a controller's report) is handled before an observer's query
-                    await asyncio.sleep(0)
-                budget = OBSERVER_LINES_PER_TURN
-                for item in decoder.feed(data):
-                    if isinstance(item, LineTooLong):
-                        d.carry_out(
-                            core.line_too_long(self.number, item.reply(), item.reason, d.now())
-                        )
+                    await d.observer_lines.handle(items, self._handle)
+                    if self._closed or self._ended:
                         return
-                    if budget == 0 and self.role == "observer":
-                        await asyncio.sleep(0)  # motion first: let feedback and commands in
-                        budget = OBSERVER_LINES_PER_TURN
-                        if self._closed:
-                            return
-                    budget -= 1
-                    if d.metrics is None:
-                        d.carry_out(core.receive_line(self.number, item, d.now()))
-                    else:
-                        role = self.role
-                        t0 = time.perf_counter()
-                        d.carry_out(core.receive_line(self.number, item, d.now()))
-                        d.metrics.observe_request(role, time.perf_counter() - t0)
-                    if self._closed:
+                    continue
+                for item in items:
+                    if not self._handle(item):
                         return
                 # one chunk (<= 64 KiB) per turn: a flooding client cannot hold the loop
                 # while the controller links' feedback waits

@@ -13,11 +13,17 @@
   rest observers streaming queries from another process, as observers in a cell are other
   programs); the moves alternate between two targets, so from the second round their sweeps
   come from the cache, as in a cyclic program; ``relay_cold_us`` (uvloop, 8 clients) empties it
-  first.  :func:`relay_latency` is the same with the observers, the application and the fake
-  controllers as ``Client`` objects in the daemon's own event loop: their own message building
-  and parsing is then counted too.
+  first (the warm figures leave out the first round, one move to each target, whose sweeps
+  are computed then).  :func:`relay_latency` is the same with the observers, the application
+  and the fake controllers as ``Client`` objects in the daemon's own event loop: their own
+  message building and parsing is then counted too.
 
-Each figure is ``{"p50", "p99", "max"}`` in microseconds.
+Each figure is ``{"p50", "p99", "max"}`` in microseconds.  The relay daemons run with the
+per-session request rate limit lifted (:func:`unlimited_requests`): the observers ask as fast as
+they are answered, thousands of queries a second, and the application sends a move per
+millisecond, both far past ``network.max_requests_per_s``; limited, the observers would be
+refused (and stop) and the application's moves refused after a few hundred, so the daemon
+would not be measured under the load the figure names.
 """
 
 from __future__ import annotations
@@ -92,7 +98,9 @@ def planner_figures(
     path.  Feedback is timed on every other sample of the released sweep.  ``cold``: the cell's
     sweep cache is emptied before every submit, so admission samples, solves and occupies the
     path every time (else the repeated moves come from the cache after their first round), and
-    its occupancy cache too (:meth:`CellModel.clear_caches`).
+    its occupancy cache too (:meth:`CellModel.clear_caches`).  Not ``cold``, the first round
+    (one move to each target, whose sweeps are computed then) is left out of the admission
+    figure when there are more.
     """
     p = Planner(cell, make_method(method))
     p.feedback(mover, q_start, 0.0, seq=0)
@@ -132,6 +140,8 @@ def planner_figures(
         else:
             p.tick(now)
         dl.append((time.perf_counter_ns() - t0) / 1e3)
+    if not cold and len(adm) > len(targets):
+        adm = adm[len(targets) :]  # the first round computed its sweeps: not from the cache
     return {
         "admission_us": stats(adm),
         "feedback_us": stats(fb or [0.0]),
@@ -184,7 +194,7 @@ async def relay_latency(
     arrivals: dict[str, float] = {}
     servers, ports = await fake_controllers(arrivals, q)
     daemon = PlannerDaemon(
-        config,
+        unlimited_requests(config),
         host="127.0.0.1",
         port=0,
         cell=cell,
@@ -244,7 +254,27 @@ async def relay_latency(
         await daemon.shutdown(drain_timeout=1.0)
         for srv in servers:
             srv.close()
-    return stats(lat)
+    return stats(warm(lat, cold))
+
+
+FIRST_ROUND = 2
+"""Moves of the relay's first round (one to each of its two targets): their sweeps are computed
+then, so a warm figure leaves them out (when there are more)."""
+
+
+def warm(lat: list[float], cold: bool) -> list[float]:
+    """The samples a warm (``cold`` False) relay figure is made of: all but the first round."""
+    return lat if cold or len(lat) <= FIRST_ROUND else lat[FIRST_ROUND:]
+
+
+UNLIMITED_REQUESTS_PER_S = 1e9
+"""The request rate per session the relay daemons allow (see the module docstring)."""
+
+
+def unlimited_requests(config: CellConfig) -> CellConfig:
+    """``config`` with ``network.max_requests_per_s`` lifted to :data:`UNLIMITED_REQUESTS_PER_S`."""
+    net = config.network.model_copy(update={"max_requests_per_s": UNLIMITED_REQUESTS_PER_S})
+    return config.model_copy(update={"network": net})
 
 
 async def daemon_relay_latency(
@@ -305,7 +335,7 @@ async def daemon_relay_latency(
     say({"q": {arm: [float(x) for x in v] for arm, v in q.items()}})
     ports = (await said())["ports"]
     daemon = PlannerDaemon(
-        config,
+        unlimited_requests(config),
         host="127.0.0.1",
         port=0,
         cell=cell,
@@ -318,6 +348,11 @@ async def daemon_relay_latency(
     try:
         while any(r.q is None for r in daemon.planner.arms):
             await asyncio.sleep(0.01)
+        if view_cell is not None:  # first: the observers' rate then counts the relay only
+            view = await _start_view(view_cell, daemon.port)
+            async with asyncio.timeout(VIEW_START_TIMEOUT_S):  # until its observer is there
+                while len(daemon.core.observers_of("arm1")) == 0:
+                    await asyncio.sleep(0.05)
         if clients > 1:
             cmd = [
                 sys.executable,
@@ -339,11 +374,6 @@ async def daemon_relay_latency(
             line = await asyncio.wait_for(load.stdout.readline(), 60.0)
             if line.strip() != b"ready":
                 raise RuntimeError(f"observer load did not start: {line!r}")
-        if view_cell is not None:
-            view = await _start_view(view_cell, daemon.port)
-            async with asyncio.timeout(VIEW_START_TIMEOUT_S):  # until its observer is there
-                while len(daemon.core.observers_of("arm1")) == 0:
-                    await asyncio.sleep(0.05)
         t_go = time.perf_counter()
         say(
             {
@@ -380,7 +410,7 @@ async def daemon_relay_latency(
         await daemon.shutdown(drain_timeout=1.0)  # before its controllers go away
         to_peer.close()
         await peer.wait()
-    return stats(lat)
+    return stats(warm(lat, cold))
 
 
 def run_relay(loop_kind: str, main: Callable[[], Coroutine[Any, Any, Stats]]) -> Stats:

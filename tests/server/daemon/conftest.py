@@ -4,8 +4,9 @@ memory, no socket, no event loop, time passed by hand.  Outputs are read back as
 
 from __future__ import annotations
 
+import asyncio
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,6 +30,15 @@ from cospace.server.daemon.outputs import (
     JournalTold,
     SendTo,
 )
+from tests.loops import loop_factories
+
+
+def pytest_asyncio_loop_factories(
+    config: pytest.Config, item: pytest.Item
+) -> Mapping[str, Callable[[], asyncio.AbstractEventLoop]]:
+    """The few async tests here (the shell's observer queue) run on both loops."""
+    return loop_factories(item)
+
 
 ARM1_SECRET = "arm1-demo-secret"
 OBSERVER_SECRET = "observer-demo-secret"

@@ -69,3 +69,22 @@ def test_bench_latency_with_view_measures_both_and_says_how(
     rates = out["observer_queries_per_s"]
     assert len(rates["without_view"]) == len(rates["with_view"]) == 1
     assert min(rates["without_view"] + rates["with_view"]) > 0, rates
+
+
+def test_the_relay_is_measured_past_the_cells_request_rate_limit(paper_cell: CellModel) -> None:
+    """The relay's application sends a move a millisecond and its observers query as fast as
+    they are answered, both past ``network.max_requests_per_s``: the bench's daemon lifts the
+    limit, or the moves past the bucket would be refused and the bench would time out (as
+    ``--moves 300`` once did with the paper cell's 200 per second)."""
+    from cospace.server.harness.latency import daemon_relay_latency, run_relay
+
+    net = paper_cell.config.network.model_copy(update={"max_requests_per_s": 2.0})
+    config = paper_cell.config.model_copy(update={"network": net})
+    rates: list[float] = []
+
+    async def main() -> dict[str, float]:
+        return await daemon_relay_latency(config, paper_cell, clients=2, moves=12, load_rate=rates)
+
+    got = run_relay("uvloop", main)
+    assert 0 < got["p50"] <= got["p99"] <= got["max"]
+    assert rates and rates[0] > 2.0, rates  # the observer kept asking past its 2 per second
