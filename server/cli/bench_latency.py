@@ -2,7 +2,9 @@
 
 See :mod:`cospace.server.harness.latency`.  The JSON object has ``admission_us`` (cold: sweep and
 occupancy caches emptied before each move), ``admission_repeat_us`` (the same moves again,
-sweeps cached), ``feedback_us`` and ``deadlock_us`` (method 2), ``relay_us`` (8 clients, uvloop:
+sweeps cached), ``feedback_us`` and ``deadlock_us`` (method 2), ``guarded_feedback_us`` (a
+guarded arm's feedback update, :mod:`cospace.server.harness.guard_latency`; when every arm
+declares stop data), ``relay_us`` (8 clients, uvloop:
 the daemon's own relay, observers in another process), ``relay_cold_us`` and ``detail`` with
 every figure per method, loop and client count, ``relay_in_loop_uvloop_8_clients`` (observers,
 application and fake controllers as clients in the daemon's own event loop), and ``conditions``
@@ -22,6 +24,7 @@ from cospace.robots.cell import load_cell
 from cospace.server.cli.args import add_cell_option
 from cospace.server.core.cell_model import CellModel
 from cospace.server.harness.bench_conditions import Conditions
+from cospace.server.harness.guard_latency import guarded_feedback_latencies
 from cospace.server.harness.latency import (
     daemon_relay_latency,
     planner_latencies,
@@ -93,6 +96,20 @@ def run(args: argparse.Namespace) -> int:
         detail[method] = planner_latencies(cell, method, repeat=args.repeat)
     warm = planner_latencies(cell, "allocation", repeat=args.repeat, cold=False)
     detail["allocation"]["admission_repeat_us"] = warm["admission_us"]
+    if all(a.stop is not None for a in config.arms):  # the guarded method needs stop data
+        guard_cold = guarded_feedback_latencies(config, cell, cold=True)
+        guard_warm = guarded_feedback_latencies(config, cell)
+        detail["guarded"] = {
+            "feedback_us": guard_warm["guarded_feedback_us"],
+            "feedback_cold_us": guard_cold["guarded_feedback_us"],
+            "other_feedback_us": guard_warm["other_feedback_us"],
+        }
+        cond.notes["guarded"] = (
+            f"feedback_us: reports of an arm under a partial movement authority, Table 3 x2 in "
+            f"lockstep ({guard_warm['guarded_reports']} reports), sweeps cached; "
+            "feedback_cold_us: the same run with the caches emptied first (a report that "
+            "frees the other arm's next command pays for its sweep)"
+        )
     for loop_kind in ("asyncio", "uvloop"):
         for n in (2, 8):
 
@@ -113,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
     cond.finish()
     out = {
         **detail["allocation"],
+        **(
+            {"guarded_feedback_us": detail["guarded"]["feedback_us"]} if "guarded" in detail else {}
+        ),
         "conditions": cond.as_json(),
         "relay_us": detail["relay_uvloop_8_clients"],
         "relay_cold_us": detail["relay_cold_uvloop_8_clients"],
@@ -129,8 +149,8 @@ def run(args: argparse.Namespace) -> int:
         ratio = cond.ratio(v["p99"])
         print(f"{name:40}{v['p50']:>10.1f}{v['p99']:>10.1f}{v['max']:>10.1f}{ratio:>10.3f}")
 
-    for method in ("interlock", "allocation"):
-        for k, v in detail[method].items():
+    for method in ("interlock", "allocation", "guarded"):
+        for k, v in detail.get(method, {}).items():
             row(method + " " + k, v)
     for k, v in detail.items():
         if k.startswith("relay"):

@@ -446,6 +446,10 @@ class Guarded(Timed):
         names = [self.planner.arms[int(b)].name for b in np.unique(owner) if b not in (FREE, arm)]
         return ", ".join(names) or "another arm"
 
+    def authority_of(self, arm: int) -> _Authority | None:
+        """The movement authority arm number ``arm`` moves under now (None: none)."""
+        return self._auth.get(arm)
+
     def holds(self, rec: ArmRecord, now: float) -> bool:
         auth = self._auth.get(rec.index)
         return auth is not None and not auth.complete

@@ -15,8 +15,10 @@ from cospace.server.harness.bench_conditions import Conditions
 def test_bench_latency_json_keys(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "latency", "--json", "--repeat", "5", "--moves", "5"]) == 0
     out = json.loads(capsys.readouterr().out)
-    for key in ("admission_us", "feedback_us", "deadlock_us", "relay_us"):
+    for key in ("admission_us", "feedback_us", "deadlock_us", "relay_us", "guarded_feedback_us"):
         assert set(out[key]) == {"p50", "p99", "max"}
+    assert set(out["detail"]["guarded"]) == {"feedback_us", "feedback_cold_us", "other_feedback_us"}
+    assert "partial movement authority" in out["conditions"]["guarded"]
     assert "relay_asyncio_2_clients" in out["detail"]
     cond = out["conditions"]
     assert len(cond["load_average"]) == 3 and cond["cpus"] >= 1
@@ -88,3 +90,18 @@ def test_the_relay_is_measured_past_the_cells_request_rate_limit(paper_cell: Cel
     got = run_relay("uvloop", main)
     assert 0 < got["p50"] <= got["p99"] <= got["max"]
     assert rates and rates[0] > 2.0, rates  # the observer kept asking past its 2 per second
+
+
+def test_the_guarded_feedback_figure_times_reports_under_a_partial_authority(
+    paper_cell: CellModel,
+) -> None:
+    """The figure is taken on Table 3 twice under ``guarded``: timing its reports changes
+    nothing of the run (the same makespan as ``bench table4``'s guarded row), and only some of
+    them are made under a partial movement authority (entering space still being left)."""
+    from cospace.server.harness.guard_latency import guarded_feedback_latencies
+
+    got = guarded_feedback_latencies(paper_cell.config, paper_cell)
+    assert got["makespan_s"] == pytest.approx(31.89, abs=0.01)
+    assert 0 < got["guarded_reports"] < got["other_reports"]
+    for key in ("guarded_feedback_us", "other_feedback_us"):
+        assert 0 < got[key]["p50"] <= got[key]["p99"] <= got[key]["max"]
