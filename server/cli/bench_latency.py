@@ -80,10 +80,53 @@ def run_view_cost(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_hold_path(args: argparse.Namespace) -> int:
+    """``--hold-path``: Table 3 twice under ``guarded`` over loopback TCP (``cospace demo``'s
+    processes: simulator, daemon, two applications) at ``--hold-speed``, and the daemon's own
+    share of every hold it sent (:class:`~cospace.server.daemon.hold_timing.HoldTiming`)."""
+    from pathlib import Path
+
+    from cospace.server.cli.demo_cmd import demo, hold_path_lines
+    from cospace.server.cli.serve_cmd import run_loop
+
+    config = load_cell(args.cell)
+    cond = Conditions.start()
+    result: dict[str, Any] = {}
+
+    async def main() -> None:
+        result.update(
+            await demo(config, Path(args.cell).resolve(), "guarded", args.hold_speed, True)
+        )
+
+    run_loop(main())
+    cond.finish()
+    out = {
+        "hold_path": result["daemon_hold_path"],
+        "completion_s": result["completion_s"],
+        "collisions": result["collisions"],
+        "speed": args.hold_speed,
+        "conditions": cond.as_json(),
+    }
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    for line in cond.lines():
+        print(line)
+    print(
+        f"Table 3 x2 under guarded over loopback TCP at {args.hold_speed:g}x real time: "
+        f"{result['completion_s']:.2f} s, {result['collisions']} collisions"
+    )
+    lines = hold_path_lines(result["daemon_hold_path"])
+    print("\n".join(lines) if lines else "no pause sent")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Measure and print."""
     if args.with_view:
         return run_view_cost(args)
+    if args.hold_path:
+        return run_hold_path(args)
     config = load_cell(args.cell)
     t0 = time.perf_counter()
     cell = CellModel(config)
@@ -179,4 +222,17 @@ def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         "connected (the view's cost to the daemon)",
     )
     p.add_argument("--rounds", type=int, default=2, help="--with-view: alternations of the two (2)")
+    p.add_argument(
+        "--hold-path",
+        action="store_true",
+        help="only the daemon's share of the guarded method's holds: Table 3 x2 under guarded "
+        "over loopback TCP (the demo's processes), input handled -> pause written, and the "
+        "planner ticks' intervals",
+    )
+    p.add_argument(
+        "--hold-speed",
+        type=float,
+        default=1.0,
+        help="--hold-path: simulator speed, x real time (default 1: planner time is wall time)",
+    )
     p.set_defaults(func=run)

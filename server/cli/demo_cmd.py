@@ -266,6 +266,7 @@ async def demo(
                 await c.close()
         completion = max(ends) - t_start
         stats = daemon.planner.stats
+        hold_path = daemon.hold_timing.summary()
         await daemon.shutdown(drain_timeout=5.0)
         daemon = None
     finally:
@@ -290,8 +291,38 @@ async def demo(
         "step_asides": stats.step_asides,
         "speed": speed,
         "wall_s": round(time.monotonic() - wall0, 2),
+        "daemon_hold_path": hold_path,
         "transport": "TCP loopback: 2 applications -> planner daemon -> 2 controller endpoints",
     }
+
+
+def hold_path_lines(h: dict[str, Any] | None) -> list[str]:
+    """The daemon's hold path (:class:`~cospace.server.daemon.hold_timing.HoldTiming`) as text:
+    nothing when no ``pause`` was sent."""
+    if not h or not sum(h["pauses"].values()):
+        return []
+    lines = []
+    for kind, v in h["input_to_pause_us"].items():
+        n = h["pauses"][kind]
+        lines.append(
+            f"daemon hold path: {n} pause(s) of a moving arm after a {kind}, input handled -> "
+            "pause written "
+            f"p50 {v['p50']:.0f} / p99 {v['p99']:.0f} / max {v['max']:.0f} µs"
+        )
+    r = h.get("at_release_us")
+    if r:
+        lines.append(
+            f"daemon hold path: {h['pauses']['at_release']} pause(s) written with their motion's"
+            f" release (not yet moving), input handled -> pause written p50 {r['p50']:.0f} / "
+            f"max {r['max']:.0f} µs"
+        )
+    t = h["tick_interval_ms"]
+    if t:
+        lines.append(
+            f"planner tick interval p50 {t['p50']:.1f} / p99 {t['p99']:.1f} / max {t['max']:.1f}"
+            " ms (wall)"
+        )
+    return lines
 
 
 def run(args: argparse.Namespace) -> int:
@@ -338,6 +369,8 @@ def run(args: argparse.Namespace) -> int:
             f"ground-truth collisions: {r['collisions']}, min clearance {r['min_clearance_mm']} mm"
         )
         print(f"waiting positions: {r['waiting_positions']}, step-asides: {r['step_asides']}")
+        for line in hold_path_lines(r.get("daemon_hold_path")):
+            print(line)
         if "lockstep_s" in result:
             print(
                 f"lockstep run of the same workload: {result['lockstep_s']:.2f} s "

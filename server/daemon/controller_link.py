@@ -37,7 +37,7 @@ from cospace.protocol.commands import ControllerCommand
 from cospace.protocol.convert import command_to_request, jointpos_to_q
 from cospace.protocol.errors import LineTooLong, ProtocolError
 from cospace.protocol.framing import LineDecoder, decode_controller_message, encode
-from cospace.server.daemon.outputs import DaemonOutput
+from cospace.server.daemon.outputs import DaemonOutput, SendCommand, SendControl
 
 if TYPE_CHECKING:
     from cospace.server.daemon.service import PlannerDaemon
@@ -336,15 +336,24 @@ class ControllerLink:
             data = await reader.read(65536)
             if not data:
                 raise ConnectionError("controller closed the connection")
+            self.daemon.hold_timing.input("report")
             items = decoder.feed(data)
             # one batch per read: the core's outputs for every line of it are carried out
-            # together (motion first, one write per client session; see ``carry_out``)
+            # together (one write per client session; see ``carry_out``), except what goes to
+            # a controller -- a release, a hold -- which goes out as soon as its line is
+            # handled, not after the rest of the read (motion first)
             outputs: list[DaemonOutput] = []
             try:
                 for item in items:
                     if isinstance(item, LineTooLong):
                         raise ConnectionError("controller sent an over-long line")
-                    outputs += self._handle_line(item)
+                    got = self._handle_line(item)
+                    if any(isinstance(o, SendCommand | SendControl) for o in got):
+                        self.daemon.carry_out(
+                            [o for o in got if isinstance(o, SendCommand | SendControl)]
+                        )
+                        got = [o for o in got if not isinstance(o, SendCommand | SendControl)]
+                    outputs += got
             finally:
                 self.daemon.carry_out(outputs)
 

@@ -44,6 +44,7 @@ from cospace.server.daemon.audit import AuditLog
 from cospace.server.daemon.controller_link import ControllerLink
 from cospace.server.daemon.daemon_core import DaemonCore
 from cospace.server.daemon.health import LoopHealth, loop_health
+from cospace.server.daemon.hold_timing import HoldTiming
 from cospace.server.daemon.journal import CommandJournal
 from cospace.server.daemon.observer_queue import ObserverQueue
 from cospace.server.daemon.outputs import (
@@ -87,6 +88,11 @@ def parse_endpoint(text: str) -> tuple[str, int]:
     """``host:port`` -> (host, port)."""
     host, _, port = text.rpartition(":")
     return host or "127.0.0.1", int(port)
+
+
+TIMER_SLACK_S = 0.001
+"""How much earlier than due the ticker's sleep ends (s): the resolution of uvloop's (libuv's)
+timers, which round a delay up to whole milliseconds."""
 
 
 class PlannerDaemon:
@@ -157,6 +163,8 @@ class PlannerDaemon:
             self.metrics = DaemonMetrics(self.core)
         self.connections: dict[int, ClientConnection] = {}
         """Open client connections by session number."""
+        self.hold_timing = HoldTiming()
+        """The daemon's share of a hold, measured (input handled → ``pause`` written)."""
         self.observer_lines = ObserverQueue()
         """Observers' lines, handed to the core a bounded slice per loop turn (motion first)."""
         self.lingering = 0
@@ -265,9 +273,20 @@ class PlannerDaemon:
         return health
 
     async def _ticker(self) -> None:
+        """Tick the core every ``network.tick_period_s`` of planner time, at a fixed rate: the
+        next tick is due one period after the last was due, not after the last one's work (the
+        guarded method's envelope counts on the next tick within a period); a tick later than
+        a whole period is not made up for, the next is due a period after it.  The sleep ends
+        :data:`TIMER_SLACK_S` early: uvloop's timers round up to whole milliseconds, and a tick
+        a little early only guards more often."""
         period = self.config.network.tick_period_s / self.time_scale
+        loop = asyncio.get_running_loop()
+        due = loop.time() + period
         while True:
-            await asyncio.sleep(period)
+            await asyncio.sleep(max(0.0, due - loop.time() - TIMER_SLACK_S))
+            now = loop.time()
+            due = due + period if now < due + period else now + period
+            self.hold_timing.tick()
             self.carry_out(self.core.tick(self.now()))
             if self.metrics is not None:
                 self.metrics.refresh()
@@ -321,12 +340,15 @@ class PlannerDaemon:
           :class:`CloseClient` and before any journal record that says they were sent.
         """
         outs = list(outputs)
+        released = {out.arm for out in outs if isinstance(out, SendCommand)}
         for out in outs:
             match out:
                 case SendCommand():
                     self.links[out.arm].send_command(out.command)
                 case SendControl():
                     self.links[out.arm].send_control(out.request)
+                    if isinstance(out.request, m.Pause):
+                        self.hold_timing.pause_written(at_release=out.arm in released)
                 case _:
                     pass
         pending: dict[int, list[bytes]] = {}

@@ -154,6 +154,7 @@ class ClientConnection:
             self._ended = True  # the core answered and closed it: read no more
             d.carry_out(d.core.line_too_long(self.number, item.reply(), item.reason, d.now()))
             return False
+        d.hold_timing.input("client")
         if d.metrics is None:
             d.carry_out(d.core.receive_line(self.number, item, d.now()))
         else:
