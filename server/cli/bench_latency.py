@@ -140,18 +140,16 @@ def run(args: argparse.Namespace) -> int:
     warm = planner_latencies(cell, "allocation", repeat=args.repeat, cold=False)
     detail["allocation"]["admission_repeat_us"] = warm["admission_us"]
     if all(a.stop is not None for a in config.arms):  # the guarded method needs stop data
-        guard_cold = guarded_feedback_latencies(config, cell, cold=True)
-        guard_warm = guarded_feedback_latencies(config, cell)
+        guarded_feedback_latencies(config, cell)  # a first run: its sweeps, first calls
+        guard = guarded_feedback_latencies(config, cell)
         detail["guarded"] = {
-            "feedback_us": guard_warm["guarded_feedback_us"],
-            "feedback_cold_us": guard_cold["guarded_feedback_us"],
-            "other_feedback_us": guard_warm["other_feedback_us"],
+            "feedback_us": guard["guarded_feedback_us"],
+            "other_feedback_us": guard["other_feedback_us"],
         }
         cond.notes["guarded"] = (
-            f"feedback_us: reports of an arm under a partial movement authority, Table 3 x2 in "
-            f"lockstep ({guard_warm['guarded_reports']} reports), sweeps cached; "
-            "feedback_cold_us: the same run with the caches emptied first (a report that "
-            "frees the other arm's next command pays for its sweep)"
+            "feedback_us: reports of an arm under a partial movement authority, Table 3 x2 in "
+            f"lockstep ({guard['guarded_reports']} reports), the second of two runs; "
+            "other_feedback_us: the run's other reports"
         )
     for loop_kind in ("asyncio", "uvloop"):
         for n in (2, 8):

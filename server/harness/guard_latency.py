@@ -5,10 +5,10 @@
   the guarded method takes over the elements the report freed, extends and renews the
   authority and runs the guard on it — timed on every such report of the paper's Table 3 run
   twice under ``guarded`` in the lockstep simulator (the real workload, not a synthetic one);
-  ``other_feedback_us``: the same run's other reports, for comparison.  ``cold``: the cell's
-  caches emptied first, so a report that frees the other arm's next command pays for that
-  command's sweep too (admission, counted in the report's update); warm, with every sweep of
-  the run cached, what is left is the update itself.
+  ``other_feedback_us``: the same run's other reports, for comparison.  A command's sweep is
+  computed when it is submitted, so a report that releases the other arm's next command does not
+  pay for it; the bench takes the second of two runs (the first pays for the process's first
+  calls).
 
 Each figure is ``{"p50", "p99", "max"}`` in microseconds, with the number of samples.
 """
@@ -31,14 +31,10 @@ from cospace.server.harness.scenario_setup import moves, start_configuration
 from cospace.sim_backend.lockstep import LockstepSim
 
 
-def guarded_feedback_latencies(
-    config: CellConfig, cell: CellModel, *, cold: bool = False
-) -> dict[str, Any]:
+def guarded_feedback_latencies(config: CellConfig, cell: CellModel) -> dict[str, Any]:
     """Feedback update latencies (µs) of Table 3 twice under ``guarded`` (module docstring):
     ``{"guarded_feedback_us", "other_feedback_us": Stats, "guarded_reports", "other_reports":
     int, "makespan_s": float}``."""
-    if cold:
-        cell.clear_caches()
     method = make_method("guarded")
     assert isinstance(method, Guarded)
     arms = [a.name for a in config.arms[:2]]

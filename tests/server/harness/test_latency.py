@@ -17,7 +17,7 @@ def test_bench_latency_json_keys(capsys: pytest.CaptureFixture[str]) -> None:
     out = json.loads(capsys.readouterr().out)
     for key in ("admission_us", "feedback_us", "deadlock_us", "relay_us", "guarded_feedback_us"):
         assert set(out[key]) == {"p50", "p99", "max"}
-    assert set(out["detail"]["guarded"]) == {"feedback_us", "feedback_cold_us", "other_feedback_us"}
+    assert set(out["detail"]["guarded"]) == {"feedback_us", "other_feedback_us"}
     assert "partial movement authority" in out["conditions"]["guarded"]
     assert "relay_asyncio_2_clients" in out["detail"]
     cond = out["conditions"]
