@@ -34,6 +34,7 @@ honouring the authority or the hold.  Lengths: m of tool path (``linear``) or ra
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -106,6 +107,46 @@ class _Authority:
         return self.limit >= self.sweep.segments
 
 
+GAP_WINDOW_S = 10.0
+"""How long (s, planner time) a gap between two guard evaluations longer than a tick period keeps
+widening the guard's envelope (:class:`_Cadence`)."""
+
+
+class _Cadence:
+    """When the guard last ran and the longest gap between its runs over the last
+    :data:`GAP_WINDOW_S` (s, planner time): the envelope's bound on the time until it runs again.
+
+    The envelope counts on the guard running again within ``nominal`` (the planner's tick
+    period).  A daemon whose loop stalled (a long admission, a loaded host) ran it later than
+    that; the gap seen is then counted instead, for a while, so that a hold is decided as early
+    as the daemon's measured cadence needs, not as its declared one allows."""
+
+    def __init__(self, nominal: float) -> None:
+        self.nominal = nominal
+        self.last: float | None = None
+        self._gaps: deque[tuple[float, float]] = deque()
+        self.longest = 0.0
+        """The longest gap (s) ever seen (for benches)."""
+        self.late = 0
+        """Evaluations that came later than ``nominal`` after the one before."""
+
+    def evaluated(self, now: float) -> None:
+        """The guard runs at ``now``."""
+        if self.last is not None:
+            gap = now - self.last
+            if gap > self.nominal * (1.0 + 1e-6):  # a tick's own rounding is no gap
+                self._gaps.append((now, gap))
+                self.late += 1
+                self.longest = max(self.longest, gap)
+        self.last = now
+
+    def bound(self, now: float) -> float:
+        """The time (s) within which the guard is counted on to run again."""
+        while self._gaps and self._gaps[0][0] < now - GAP_WINDOW_S:
+            self._gaps.popleft()
+        return max([self.nominal, *(g for _t, g in self._gaps)])
+
+
 @dataclass
 class GuardStats:
     """Counters (benches): guarded releases, authority extensions, holds, resumes."""
@@ -125,6 +166,10 @@ class GuardStats:
     """Renewals after which the controller may have latched an expiry hold — sent late
     (:data:`LATE_RENEWAL_S`), or with the arm reporting no motion since the authority before —
     each followed by a ``resume``."""
+    late_evaluations: int = 0
+    """Guard runs that came more than a tick period after the one before (a stalled loop)."""
+    longest_gap_s: float = 0.0
+    """The longest time (s) between two guard runs."""
 
 
 class Guarded(Timed):
@@ -136,6 +181,7 @@ class Guarded(Timed):
         super().__init__(horizon=horizon, idle_grace_s=idle_grace_s)
         self._auth: dict[int, _Authority] = {}
         self.guard_stats = GuardStats()
+        self._cadence = _Cadence(0.0)
 
     def attach(self, planner: Planner) -> None:
         """Refuses a cell whose arms do not all declare their stopping data."""
@@ -150,6 +196,7 @@ class Guarded(Timed):
                 f"and distance against speed): missing {', '.join(missing)}"
             )
         super().attach(planner)
+        self._cadence = _Cadence(planner.cell.config.network.tick_period_s)
 
     # ----------------------------------------------------------------- data of an arm
     def _stop(self, arm: int) -> StopData:
@@ -173,14 +220,14 @@ class Guarded(Timed):
             return float(np.linalg.norm(np.asarray(limits)))
         return self.planner.timing.max_speed_mm_s * MM
 
-    def _envelope(self, arm: int, sweep: PathSweep, age: float) -> float:
+    def _envelope(self, arm: int, sweep: PathSweep, age: float, now: float) -> float:
         """Path travel (same measure) an arm may still cover before it is at rest when a hold
-        is decided now, on a report ``age`` s old: full speed through the age, the next tick
-        and the hold latency, then the stop distance from full speed."""
+        is decided now, on a report ``age`` s old: full speed through the age, until the guard
+        runs again (a tick period, or the longest gap of late: :class:`_Cadence`) and the hold
+        latency, then the stop distance from full speed."""
         stop = self._stop(arm)
         v = self._speed_bound(arm, sweep)
-        tick = self.planner.cell.config.network.tick_period_s
-        return v * (age + tick + stop.hold_latency_s) + stop.distance(1.0)
+        return v * (age + self._cadence.bound(now) + stop.hold_latency_s) + stop.distance(1.0)
 
     # ----------------------------------------------------------------- deciding
     def decide(
@@ -321,6 +368,9 @@ class Guarded(Timed):
     def _guard(self, now: float, out: list[Action]) -> None:
         """Hold an arm whose worst-case stop would pass its limit at the next tick; resume a
         held one whose limit has moved far enough ahead."""
+        self._cadence.evaluated(now)
+        self.guard_stats.late_evaluations = self._cadence.late
+        self.guard_stats.longest_gap_s = self._cadence.longest
         for arm, auth in self._auth.items():
             self._guard_arm(arm, auth, now, out)
 
@@ -337,7 +387,7 @@ class Guarded(Timed):
         age = max(0.0, now - t_seen) + p.timing.feedback_delay_s
         reached = self._reached(rec, auth, length)
         limit = float(sw.s[auth.limit]) * length
-        worst = reached + self._envelope(arm, sw, age)
+        worst = reached + self._envelope(arm, sw, age, now)
         if not auth.held and worst >= limit:
             auth.hold_bound = worst
             self._hold(rec, auth, now, f"entering space {self._holders(arm, sw)} still leaves", out)

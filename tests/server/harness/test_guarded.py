@@ -416,3 +416,35 @@ def test_a_done_short_of_the_authority_is_left_reservation(paper: CellConfig) ->
     _run_case(paper, method, case, on_step=on_step)
     assert faults and faults[0][0] == "left_reservation"
     assert "done" in faults[0][1]
+
+
+def test_a_late_guard_run_widens_the_envelope_for_a_while(paper: CellConfig) -> None:
+    """The envelope counts on the guard running again within a tick period.  When it ran
+    later (a stalled daemon loop), the gap seen is counted instead for ``GAP_WINDOW_S``, so a
+    hold is decided as early as the measured cadence needs; then the tick period again."""
+    from cospace.server.core.methods.guarded import GAP_WINDOW_S
+
+    cell = CellModel(paper)
+    method = Guarded()
+    Planner(cell, method)
+    q = start_configuration(cell, "arm1", table3_program("arm1")[0][1])
+    sweep = cell.sweep(0, q, q_target=q + 0.05)
+    v = method._speed_bound(0, sweep)
+    out: list[Any] = []
+    t = 0.0
+    for _ in range(3):
+        method._guard(t, out)
+        t += paper.network.tick_period_s
+    t -= paper.network.tick_period_s
+    nominal = method._envelope(0, sweep, 0.0, t)
+    t += 0.06  # 60 ms until the next run instead of 10
+    method._guard(t, out)
+    assert method._envelope(0, sweep, 0.0, t) == pytest.approx(nominal + v * 0.05)
+    assert method.guard_stats.late_evaluations == 1
+    assert method.guard_stats.longest_gap_s == pytest.approx(0.06)
+    end = t + GAP_WINDOW_S + 0.05
+    while t < end:
+        t += paper.network.tick_period_s
+        method._guard(t, out)
+    assert method._envelope(0, sweep, 0.0, t) == pytest.approx(nominal)
+    assert method.guard_stats.late_evaluations == 1 and not out
