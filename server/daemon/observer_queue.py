@@ -22,12 +22,15 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from cospace.protocol.errors import LineTooLong
+
+log = logging.getLogger("cospace.session")
 
 OBSERVER_SLICE_S = 0.0001
 """Wall seconds of observer lines handed to the core per loop turn, at most (plus the one line
@@ -123,7 +126,12 @@ class ObserverQueue:
             batch = ring.popleft()
             if batch.items:
                 item = batch.items.popleft()
-                if not batch.handle(item):
+                try:
+                    going_on = batch.handle(item)
+                except Exception:  # never let one connection's line stop every observer's
+                    log.exception("observer line failed: the rest of its read is dropped")
+                    going_on = False
+                if not going_on:
                     batch.items.clear()
             if batch.items:
                 ring.append(batch)

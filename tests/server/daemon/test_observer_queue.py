@@ -152,3 +152,27 @@ async def test_a_cancelled_reader_drops_its_lines_and_close_releases_the_rest() 
     await asyncio.wait_for(stays, 1.0)
     assert sum(1 for h in handled if h.startswith(b"g")) == n_gone
     assert sum(1 for h in handled if h.startswith(b"s")) < 100
+
+
+async def test_a_handler_that_raises_costs_only_its_own_lines(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    q = ObserverQueue(slice_s=1.0)
+    handled: list[bytes] = []
+
+    def broken(item: bytes | LineTooLong) -> bool:
+        raise RuntimeError("a bug in handling one line")
+
+    def normal(item: bytes | LineTooLong) -> bool:
+        assert isinstance(item, bytes)
+        handled.append(item)
+        return True
+
+    await asyncio.wait_for(
+        asyncio.gather(q.handle([b"x0", b"x1"], broken), q.handle([b"y0", b"y1"], normal)), 5.0
+    )
+    assert handled == [b"y0", b"y1"]
+    assert "observer line failed" in caplog.text
+    await asyncio.wait_for(q.handle([b"y2"], normal), 5.0)  # the queue's task still works
+    assert handled[-1] == b"y2"
+    await q.close()
