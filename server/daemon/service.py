@@ -280,10 +280,11 @@ class PlannerDaemon:
         :data:`TIMER_SLACK_S` early: uvloop's timers round up to whole milliseconds, and a tick
         a little early only guards more often."""
         period = self.config.network.tick_period_s / self.time_scale
+        slack = min(TIMER_SLACK_S, period / 2.0)  # a fast time scale: at most half a period
         loop = asyncio.get_running_loop()
         due = loop.time() + period
         while True:
-            await asyncio.sleep(max(0.0, due - loop.time() - TIMER_SLACK_S))
+            await asyncio.sleep(max(0.0, due - loop.time() - slack))
             now = loop.time()
             due = due + period if now < due + period else now + period
             self.hold_timing.tick()
