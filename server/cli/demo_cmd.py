@@ -82,9 +82,15 @@ async def _run_arm(client: Client, arm: str) -> float:
 
 
 async def _run_programs(
-    config: CellConfig, method: str, speed: float, controllers: dict[str, tuple[str, int]]
-) -> tuple[float, Any]:
-    """The daemon on ``controllers``, two clients running Table 3: (completion s, stats)."""
+    config: CellConfig,
+    method: str,
+    speed: float,
+    controllers: dict[str, tuple[str, int]],
+    deadline: float | None = None,
+) -> tuple[float, Any, dict[str, Any]]:
+    """The daemon on ``controllers``, two clients running Table 3: (completion s, the
+    planner's stats, the daemon's hold path); ``deadline`` (``time.monotonic``) for the arms'
+    positions to be known, else :data:`START_TIMEOUT_S` from now."""
     arms = list(controllers)
     daemon: PlannerDaemon | None = PlannerDaemon(
         config,
@@ -97,7 +103,8 @@ async def _run_programs(
     assert daemon is not None
     try:
         await daemon.start()
-        deadline = time.monotonic() + START_TIMEOUT_S
+        if deadline is None:
+            deadline = time.monotonic() + START_TIMEOUT_S
         while daemon.planner.holding_all() is not None or any(
             r.q is None for r in daemon.planner.arms
         ):
@@ -125,9 +132,10 @@ async def _run_programs(
             for c in clients:
                 await c.close()
         stats = daemon.planner.stats
+        hold_path = daemon.hold_timing.summary()
         await daemon.shutdown(drain_timeout=5.0)
         daemon = None
-        return max(ends) - t_start, stats
+        return max(ends) - t_start, stats, hold_path
     finally:
         if daemon is not None:
             with contextlib.suppress(Exception):
@@ -169,7 +177,7 @@ async def demo_hses(config: CellConfig, method: str, speed: float) -> dict[str, 
             ep = YaskawaEndpoint(cell, name, speed=speed, port=0)
             await ep.start()
             adapters.append(ep)
-        completion, stats = await _run_programs(
+        completion, stats, hold_path = await _run_programs(
             config, method, speed, {ep.arm.name: ("127.0.0.1", ep.port) for ep in adapters}
         )
     finally:
@@ -184,6 +192,7 @@ async def demo_hses(config: CellConfig, method: str, speed: float) -> dict[str, 
         "step_asides": stats.step_asides,
         "speed": speed,
         "wall_s": round(time.monotonic() - wall0, 2),
+        "daemon_hold_path": hold_path,
         "adapters": summaries,
         "transport": "TCP loopback: 2 applications -> planner daemon -> 2 Yaskawa adapters "
         "-> yrcom -> UDP -> HSES emulator",
@@ -223,56 +232,19 @@ async def demo(
         stderr=None if not quiet else asyncio.subprocess.DEVNULL,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
-    daemon: PlannerDaemon | None = None
     wall0 = time.monotonic()
     try:
         deadline = time.monotonic() + START_TIMEOUT_S
         for port in ports:
             await _wait_listening(port, deadline)
-        daemon = PlannerDaemon(
+        completion, stats, hold_path = await _run_programs(
             config,
-            method=method,
-            host="127.0.0.1",
-            port=0,
-            controllers={a: ("127.0.0.1", p) for a, p in zip(arms, ports, strict=True)},
-            time_scale=speed,
+            method,
+            speed,
+            {a: ("127.0.0.1", p) for a, p in zip(arms, ports, strict=True)},
+            deadline,
         )
-        await daemon.start()
-        while daemon.planner.holding_all() is not None or any(
-            r.q is None for r in daemon.planner.arms
-        ):
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"positions not known: {daemon.planner.holding_all()}")
-            await asyncio.sleep(0.02)
-        creds = config.network.credentials
-        clients = [
-            await connect(
-                "127.0.0.1",
-                daemon.port,
-                role="application",
-                arm=a,
-                credential=creds.get(a),
-                client="cospace-demo",
-            )
-            for a in arms
-        ]
-        t_start = daemon.now()
-        try:
-            ends = await asyncio.gather(
-                *(_run_arm(c, a) for c, a in zip(clients, arms, strict=True))
-            )
-        finally:
-            for c in clients:
-                await c.close()
-        completion = max(ends) - t_start
-        stats = daemon.planner.stats
-        hold_path = daemon.hold_timing.summary()
-        await daemon.shutdown(drain_timeout=5.0)
-        daemon = None
     finally:
-        if daemon is not None:
-            with contextlib.suppress(Exception):
-                await daemon.shutdown(drain_timeout=1.0)
         if sim.returncode is None:
             sim.send_signal(signal.SIGTERM)
             try:
