@@ -34,8 +34,9 @@ log = logging.getLogger("cospace.session")
 
 OBSERVER_SLICE_S = 0.0001
 """Wall seconds of observer lines handed to the core per loop turn, at most (plus the one line
-in hand when it runs out): 0.2 ms, a few queries (a ``getFeedbackPosJoint`` costs the core about
-70 µs on the reference machine)."""
+in hand when it runs out): 0.1 ms, one or two queries (a ``getFeedbackPosJoint`` costs the core
+about 70 µs on the development machine).  Measured there against 0.2 ms, three runs each: relay
+p99 0.83–0.99 ms against 0.95–2.26 ms, for about 10 % fewer observer answers."""
 
 Item = bytes | LineTooLong
 Handler = Callable[[Item], bool]

@@ -25,7 +25,7 @@ from cospace.server.core.cell_model import CellModel
 from cospace.server.core.methods import make_method
 from cospace.server.core.methods.guarded import Guarded
 from cospace.server.core.planner import Planner
-from cospace.server.harness.latency import Stats, stats
+from cospace.server.harness.latency import stats
 from cospace.server.harness.lockstep_run import run_programs
 from cospace.server.harness.scenario_setup import moves, start_configuration
 from cospace.sim_backend.lockstep import LockstepSim
@@ -71,6 +71,3 @@ def guarded_feedback_latencies(config: CellConfig, cell: CellModel) -> dict[str,
         "other_reports": len(other),
         "makespan_s": round(result.makespan, 3),
     }
-
-
-__all__ = ["Stats", "guarded_feedback_latencies"]
