@@ -93,7 +93,8 @@ class InterruptibleController(EmulatedController):
         self._reasons: set[str] = set()
         """Why the arm is held (braking, or at rest, with the queue held): ``pause`` (a
         request, after the latency), ``authority`` (about to pass its movement authority),
-        ``expired`` (its authority expired unrenewed; latched until :meth:`resume`)."""
+        ``expired`` (its authority expired unrenewed; latched until :meth:`resume`), ``halted``
+        (:meth:`halt`, a fault injected)."""
         self._authority: dict[str, tuple[float, float]] = {}
         """Command id -> (limit as a path fraction, expiry in s of controller time)."""
         self._cum: tuple[_Execution, FloatArray] | None = None
@@ -175,6 +176,12 @@ class InterruptibleController(EmulatedController):
         self._brake_at_k = None
         self._drop("pause")
         self._drop("expired")
+
+    def halt(self) -> None:
+        """Fault injection: the arm brakes to rest by itself (true stop data, no latency) and
+        does not go on — a controller fault, an operator's hold at the pendant.  Neither
+        :meth:`resume` nor a new authority lifts it; :meth:`stop` ends its motion."""
+        self._add("halted")
 
     def authorize(self, cmd_id: str, limit: float, expires: float) -> None:
         """Movement authority for command ``cmd_id``: the arm may not pass ``limit`` (path

@@ -48,7 +48,16 @@ from cospace.robots.cell import CellConfig
 from cospace.server.core.actions import Action, Notify
 from cospace.server.core.cell_model import CellModel
 from cospace.server.core.methods import make_method
+from cospace.server.core.methods.guarded import Guarded
 from cospace.server.core.planner import Planner
+from cospace.server.harness.guard_faults import (
+    BURST_S,
+    CUT_S,
+    STALL_EPS_S,
+    GuardFault,
+    GuardFaultRun,
+    emulated_config,
+)
 from cospace.server.harness.lockstep_run import run_programs
 from cospace.server.harness.verify import ScenarioGenerator, _bound
 from cospace.sim_backend.controller import PathDeviation
@@ -77,10 +86,19 @@ class FaultSpec:
     freeze: bool = False
     off_path: str = ""
     """``"joint"`` (joint interpolation of tool-pose moves) or ``"offset"`` (pose error)."""
+    guard: GuardFault | None = None
+    """A fault of the guarded basis (:mod:`cospace.server.harness.guard_faults`)."""
+
+    @property
+    def judged(self) -> bool:
+        """False for a row measured and reported but not held to the promises."""
+        return self.guard is None or self.guard.judged
 
 
-def default_specs(config: CellConfig) -> list[FaultSpec]:
-    """The matrix of the issue: delays with jitter, drops, freeze, reorder, duplicates."""
+def default_specs(config: CellConfig, method: str = "allocation") -> list[FaultSpec]:
+    """The matrix of the issue: delays with jitter, drops, freeze, reorder, duplicates, a
+    controller off its path; with ``method`` ``guarded`` also the guarded basis' faults
+    (:func:`guarded_specs`)."""
     period = config.timing.feedback_period_s
     specs = [
         FaultSpec(f"delay {ms} ms", delay_s=ms / 1000.0, jitter_s=max(0.2 * ms / 1000.0, 0.01))
@@ -95,7 +113,25 @@ def default_specs(config: CellConfig) -> list[FaultSpec]:
         FaultSpec("off-path: joint interpolation", off_path="joint"),
         FaultSpec(f"off-path: {POSE_ERROR_M * 1000:g} mm pose error", off_path="offset"),
     ]
+    if method == "guarded":
+        specs += guarded_specs()
     return specs
+
+
+def guarded_specs() -> list[FaultSpec]:
+    """The guarded basis' rows (:mod:`cospace.server.harness.guard_faults`)."""
+    ms = f"{STALL_EPS_S * 1000:g} ms"
+    return [
+        FaultSpec("guard: hold at the declared latency", guard=GuardFault("hold")),
+        FaultSpec("guard: hold at 2× the latency", guard=GuardFault("hold", latency_factor=2.0)),
+        FaultSpec("guard: hold ignored", guard=GuardFault("ignore")),
+        FaultSpec(f"guard: link cut {CUT_S:g} s while entering", guard=GuardFault("cut")),
+        FaultSpec(f"guard: planner stalled to expiry − {ms}", guard=GuardFault("stall-")),
+        FaultSpec(f"guard: planner stalled to expiry + {ms}", guard=GuardFault("stall+")),
+        FaultSpec(f"guard: reports lost {BURST_S:g} s while entering", guard=GuardFault("burst")),
+        FaultSpec("guard: leaving arm stops dead", guard=GuardFault("dead")),
+        FaultSpec("guard: unauthorised resume", guard=GuardFault("resume")),
+    ]
 
 
 def deviation_for(spec: FaultSpec, cell: CellModel, arm: int) -> PathDeviation | None:
@@ -153,6 +189,19 @@ class FaultRow:
     """Freeze runs in which no stale_feedback Fault followed the freeze (should be 0)."""
     failure_reasons: list[str] = field(default_factory=list)
     first_problem: str = ""
+    judged: bool = True
+    """False: measured and reported, not held to the promises (:attr:`FaultSpec.judged`)."""
+    guard: bool = False
+    """A guarded basis row: :attr:`first_hold_s` / :attr:`hold_samples` are from each onset to
+    the affected arm standing still (ground truth)."""
+    went_on: int = 0
+    """Guarded rows: onsets after which the affected arm ended its motion unheld."""
+    ended_early: int = 0
+    """Guarded rows: runs ended on purpose before every command ended (``leaving arm stops
+    dead``: its motion never ends); not counted as stalls."""
+    triggered: int = 0
+    """Guarded rows: runs in which the fault was injected (the others are checked all the
+    same)."""
 
     def as_json(self) -> dict[str, Any]:
         """The row as a JSON object (times in s)."""
@@ -181,6 +230,11 @@ class FaultRow:
             "unheld_freezes": self.unheld_freezes,
             "failure_reasons": sorted(set(self.failure_reasons)),
             "first_problem": self.first_problem,
+            "judged": self.judged,
+            "guard": self.guard,
+            "triggered": self.triggered,
+            "went_on": self.went_on,
+            "ended_early": self.ended_early,
         }
 
     @property
@@ -296,9 +350,9 @@ def fault_matrix(
     arms = [a.name for a in config.arms]
     scenarios = [gen.scenario(seed + i, commands_per_arm) for i in range(runs_per_fault)]
     rows: list[FaultRow] = []
-    matrix = specs or default_specs(config)
+    matrix = specs or default_specs(config, method)
     for spec in matrix:
-        row = FaultRow(spec.name)
+        row = FaultRow(spec.name, judged=spec.judged, guard=spec.guard is not None)
         for i, (programs, q_start, starts) in enumerate(scenarios):
             arm_i = i % len(arms)
             faulty_arm = arms[arm_i]
@@ -314,21 +368,43 @@ def fault_matrix(
             obs = _Observer()
             truth = _Truth(spec, faulty_arm, arm_i, obs)
             t_max = _bound(config, programs)
+            planning = make_method(method)
+            hook: GuardFaultRun | None = None
+            ended = False
+            on_action: Callable[[Action, float], None] = obs
+            on_step: Callable[[float, LockstepSim, Planner], bool] | None = (
+                truth if (spec.freeze or spec.off_path) else None
+            )
+            if spec.guard is not None:
+                if not isinstance(planning, Guarded):
+                    raise ValueError(f"the fault {spec.name!r} needs method guarded")
+                hook = GuardFaultRun(spec.guard, planning)
+                on_action = _both(obs, hook.saw)
+                on_step = hook
             res = run_programs(
-                config,
+                emulated_config(config, spec.guard) if spec.guard is not None else config,
                 cell,
-                make_method(method),
+                planning,
                 programs,
                 q_start,
                 start_times=starts,
                 t_max=t_max,
                 faults=faults,
                 feedback_delay_s=spec.delay_s,
-                on_action=obs,
+                on_action=on_action,
                 deviations={faulty_arm: dev} if dev is not None else None,
-                on_step=truth if (spec.freeze or spec.off_path) else None,
+                on_step=on_step,
+                link=hook,
             )
-            obs.finish(t_max)
+            if hook is not None:
+                row.triggered += hook.onset is not None
+                row.went_on += hook.went_on
+                ended = hook.end_at is not None and not res.completed
+                row.ended_early += ended
+                row.hold_samples += hook.samples
+                if hook.samples:
+                    row.first_hold_s = _max(row.first_hold_s, max(hook.samples))
+            obs.finish(hook.end_at if hook is not None and ended and hook.end_at else t_max)
             unfinished = obs.accepted - obs.done - set(obs.failed) - obs.rejected
             lost = set() if obs.active else unfinished
             row.runs += 1
@@ -341,7 +417,7 @@ def fault_matrix(
             row.latched += [f"{a}:{c}" for a, c in obs.active]
             row.collisions += res.collisions
             row.invariant_violations += res.invariant_violations
-            row.stalls += not res.completed
+            row.stalls += not res.completed and not ended
             row.stale_faults += len(obs.stale_raised)
             row.longest_stale_s = max(row.longest_stale_s, obs.longest_stale)
             row.failure_reasons += list(obs.failed.values())
@@ -387,6 +463,16 @@ def fault_matrix(
     return rows
 
 
+def _both(
+    a: Callable[[Action, float], None], b: Callable[[Action, float], None]
+) -> Callable[[Action, float], None]:
+    def both(act: Action, now: float) -> None:
+        a(act, now)
+        b(act, now)
+
+    return both
+
+
 def _fmt_s(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.2f}"
 
@@ -404,6 +490,12 @@ def format_table(rows: list[FaultRow]) -> str:
         "| latched faults |"
     )
     lines = [head, "|" + "---|" * 14]
+    if any(r.guard for r in rows):
+        lines.insert(
+            0,
+            "guarded rows: fault→hold is from each onset (hold rows: each pause sent) until the "
+            "affected arm stood still (ground truth)\n",
+        )
     for r in rows:
         hold = "n/a"
         if r.first_hold_s is not None:
@@ -411,8 +503,10 @@ def format_table(rows: list[FaultRow]) -> str:
         viol = f"{r.invariant_violations}"
         if r.departures:
             viol += f" ({r.departures} runs strayed)"
+        runs = f"{r.runs} ({r.triggered} triggered)" if r.guard else f"{r.runs}"
+        name = r.fault if r.judged else f"{r.fault} (measured, not judged)"
         lines.append(
-            f"| {r.fault} | {r.runs} | {r.accepted} | {r.done} | {r.failed} | {r.held} "
+            f"| {name} | {runs} | {r.accepted} | {r.done} | {r.failed} | {r.held} "
             f"| {r.lost} | {r.collisions} | {viol} | {r.stalls} "
             f"| {hold} | {_fmt_s(r.hold_s)} | {r.longest_stale_s:.2f} "
             f"| {_latched(r)} |"
@@ -430,12 +524,14 @@ def all_kept(rows: list[FaultRow]) -> bool:
     invariant violation on the link faults; on the off-path faults (where the controller
     itself leaves the reservation, by construction) every departure was followed by a
     ``left_reservation`` Fault.  (A freeze of an arm that does not move needs no hold:
-    ``unheld_freezes`` is reported, not judged.)"""
+    ``unheld_freezes`` is reported, not judged; so are the rows outside the guarded basis,
+    :attr:`FaultRow.judged` False.)"""
     return all(
         r.collisions == 0
         and r.lost == 0
         and (r.undetected == 0 if is_off_path(r) else r.invariant_violations == 0)
         for r in rows
+        if r.judged
     )
 
 
@@ -447,5 +543,6 @@ __all__ = [
     "deviation_for",
     "fault_matrix",
     "format_table",
+    "guarded_specs",
     "is_off_path",
 ]

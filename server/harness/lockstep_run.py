@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -44,6 +45,24 @@ as not having ended there (the controller's IK tolerance and end-of-motion settl
 smaller; a step-aside is 25 mm or more)."""
 
 FloatArray = npt.NDArray[np.float64]
+
+
+class LinkFaults(Protocol):
+    """Faults of the links between the planner and the controllers, and of the planner itself,
+    injected into :func:`run_programs` (``cospace verify faults`` guarded rows).  Every time is
+    s of simulated time."""
+
+    def drops_report(self, arm: str, now: float) -> bool:
+        """True: ``arm``'s report arriving at ``now`` is lost on the way to the planner."""
+
+    def cuts_orders(self, arm: str, now: float) -> bool:
+        """True: orders to ``arm``'s controller sent at ``now`` do not reach it.  Movement
+        authorities, holds and resumes are lost; releases and stops reach it once the link
+        is back (a connection that survived the cut delivers them late, in order)."""
+
+    def planner_stalled(self, now: float) -> bool:
+        """True: the planner does not run at ``now`` (a stalled daemon): what the controllers
+        report waits, and is handled, in order, when it runs again."""
 
 
 @dataclass(frozen=True)
@@ -119,6 +138,7 @@ def run_programs(
     on_action: Callable[[Action, float], None] | None = None,
     deviations: dict[str, PathDeviation] | None = None,
     on_step: Callable[[float, LockstepSim, Planner], bool] | None = None,
+    link: LinkFaults | None = None,
 ) -> RunResult:
     """Run ``programs`` (per arm) from ``q_start`` with ``method``; returns the measurements.
 
@@ -126,7 +146,8 @@ def run_programs(
     every planner action with the time (s) it was produced; ``deviations`` makes arms'
     controllers leave the modelled path; ``on_step``, if given, is called after every sampling
     step with the time (s), the simulator (ground truth) and the planner, and ends the run
-    early by returning True (the run then counts as not completed unless it was).
+    early by returning True (the run then counts as not completed unless it was); ``link``
+    injects faults of the links and of the planner (:class:`LinkFaults`).
     """
     planner = Planner(cell, method)
     guarded = isinstance(method, Guarded)
@@ -161,49 +182,63 @@ def run_programs(
     """Per arm, the true pose its application last put it at (None: a released motion of
     its failed, and it stands where it stopped)."""
 
+    late_orders: list[Action] = []
+    """Releases and stops sent over a cut link, delivered once it is back."""
+
     def handle(actions: list[Action], now: float) -> None:
-        nonlocal last_done
         for act in actions:
             if on_action is not None:
                 on_action(act, now)
-            if isinstance(act, Release):
-                cmd = act.command
-                origin = cmd.origin if isinstance(cmd, PtpMove) else "app"
-                label = getattr(cmd, "label", "") or cmd.id
-                labels[(act.arm, cmd.id)] = (label, origin)
-                if origin == "app":
-                    released_app.add((act.arm, cmd.id))
-                sim.send(act.arm, cmd, now)
-            elif realtime is not None and isinstance(act, Authorize):
-                realtime.arm_controllers[act.arm].authorize(act.cmd_id, act.limit, act.expires)
-            elif realtime is not None and isinstance(act, Hold):
-                realtime.arm_controllers[act.arm].pause()
-                held_since.setdefault(act.arm, now)
-            elif realtime is not None and isinstance(act, Stop):
-                realtime.arm_controllers[act.arm].stop()  # the motion is reported failed
-            elif realtime is not None and isinstance(act, Resume):
-                realtime.arm_controllers[act.arm].resume()
-                if act.arm in held_since:
-                    chart.append(ChartBox(act.arm, "H", "hold", held_since.pop(act.arm), now))
-            elif isinstance(act, Notify):
-                ev = act.event
-                if isinstance(ev, TaskDone):
-                    flags.add((act.arm, ev.task))
-                elif isinstance(ev, Waiting):
-                    waiting[act.arm] = ev
-                elif isinstance(ev, Done) and ev.cmd_id in app_ids.get(act.arm, set()):
-                    done_ids[act.arm].add(ev.cmd_id)
-                    last_done = max(last_done, now)
-                    if ev.cmd_id in moves.get(act.arm, set()):
-                        put_true[act.arm] = sim.q(act.arm).copy()
-                elif isinstance(ev, Failed):
-                    failed.append(f"{act.arm}:{ev.cmd_id}: {ev.reason}")
-                    done_ids[act.arm].add(ev.cmd_id)
-                    if (act.arm, ev.cmd_id) in released_app:
-                        put_true[act.arm] = None
-                elif isinstance(ev, Rejected):
-                    rejected.append(f"{act.arm}:{ev.cmd_id}: {ev.reason}")
-                    done_ids[act.arm].add(ev.cmd_id)
+            if (
+                link is not None
+                and isinstance(act, (Release, Authorize, Hold, Stop, Resume))
+                and link.cuts_orders(act.arm, now)
+            ):
+                if isinstance(act, (Release, Stop)):
+                    late_orders.append(act)
+                continue
+            deliver(act, now)
+
+    def deliver(act: Action, now: float) -> None:
+        nonlocal last_done
+        if isinstance(act, Release):
+            cmd = act.command
+            origin = cmd.origin if isinstance(cmd, PtpMove) else "app"
+            label = getattr(cmd, "label", "") or cmd.id
+            labels[(act.arm, cmd.id)] = (label, origin)
+            if origin == "app":
+                released_app.add((act.arm, cmd.id))
+            sim.send(act.arm, cmd, now)
+        elif realtime is not None and isinstance(act, Authorize):
+            realtime.arm_controllers[act.arm].authorize(act.cmd_id, act.limit, act.expires)
+        elif realtime is not None and isinstance(act, Hold):
+            realtime.arm_controllers[act.arm].pause()
+            held_since.setdefault(act.arm, now)
+        elif realtime is not None and isinstance(act, Stop):
+            realtime.arm_controllers[act.arm].stop()  # the motion is reported failed
+        elif realtime is not None and isinstance(act, Resume):
+            realtime.arm_controllers[act.arm].resume()
+            if act.arm in held_since:
+                chart.append(ChartBox(act.arm, "H", "hold", held_since.pop(act.arm), now))
+        elif isinstance(act, Notify):
+            ev = act.event
+            if isinstance(ev, TaskDone):
+                flags.add((act.arm, ev.task))
+            elif isinstance(ev, Waiting):
+                waiting[act.arm] = ev
+            elif isinstance(ev, Done) and ev.cmd_id in app_ids.get(act.arm, set()):
+                done_ids[act.arm].add(ev.cmd_id)
+                last_done = max(last_done, now)
+                if ev.cmd_id in moves.get(act.arm, set()):
+                    put_true[act.arm] = sim.q(act.arm).copy()
+            elif isinstance(ev, Failed):
+                failed.append(f"{act.arm}:{ev.cmd_id}: {ev.reason}")
+                done_ids[act.arm].add(ev.cmd_id)
+                if (act.arm, ev.cmd_id) in released_app:
+                    put_true[act.arm] = None
+            elif isinstance(ev, Rejected):
+                rejected.append(f"{act.arm}:{ev.cmd_id}: {ev.reason}")
+                done_ids[act.arm].add(ev.cmd_id)
 
     def feed_programs(now: float) -> None:
         for arm, steps in pending.items():
@@ -211,6 +246,45 @@ def run_programs(
                 continue
             while steps and all(f in flags for f in steps[0].after):
                 handle(planner.submit(arm, steps.pop(0).command, now), now)
+
+    def process(ev: sim_events.SimEvent, now: float) -> None:
+        if isinstance(ev, sim_events.Feedback):
+            # numbered by measurement instant k (seq k + 1; the start report is 0); a
+            # controller event at instant k comes before that instant's measurement
+            seq = round(ev.t_measured / dt) + 1
+            handle(planner.feedback(ev.arm, ev.q, now, seq=seq), now)
+        elif isinstance(ev, sim_events.Started):
+            path = sim.planned_path(ev.arm)
+            if path is not None and len(path):  # its true configurations, in one batch
+                cell.arms[cell.arm_index(ev.arm)].kin.prefetch_sphere_centres(path)
+            lab, origin = labels.get((ev.arm, ev.cmd_id), (ev.cmd_id, "app"))
+            open_box[ev.arm] = (ev.cmd_id, ev.t_start)
+        elif isinstance(ev, sim_events.Done):
+            if ev.arm in open_box:
+                cid, t0 = open_box.pop(ev.arm)
+                lab, origin = labels.get((ev.arm, cid), (cid, "app"))
+                chart.append(ChartBox(ev.arm, lab, origin, t0, ev.t))
+            # reports measured before this instant (seq <= k) show the arm mid-motion
+            done_seq = round(ev.t / dt)
+            handle(planner.motion_done(ev.arm, ev.cmd_id, now, seq=done_seq), now)
+        elif isinstance(ev, sim_events.Failed):
+            open_box.pop(ev.arm, None)
+            fail_seq = round(ev.t / dt)
+            handle(planner.motion_failed(ev.arm, ev.cmd_id, ev.reason, now, fail_seq), now)
+
+    def check(now: float) -> None:
+        """The planner's invariants against the true configurations (and the guard's)."""
+        nonlocal violations, first_violation
+        problems = planner.check_invariants({a.name: sim.q(a.name) for a in config.arms})
+        if realtime is not None:
+            problems += _guard_truth(realtime, cell, planner, now)
+        if problems:
+            violations += 1
+            if not first_violation:
+                first_violation = f"t={now:.2f}s: " + "; ".join(problems)
+
+    backlog: list[sim_events.SimEvent] = []
+    """What the controllers reported while the planner was stalled (``link``)."""
 
     moves = {
         a: {s.command.id for s in p if isinstance(s.command, PtpMove)} for a, p in programs.items()
@@ -224,40 +298,32 @@ def run_programs(
     while k * dt < t_max:
         k += 1
         now = k * dt
-        for ev in sim.advance(now):
-            if isinstance(ev, sim_events.Feedback):
-                # numbered by measurement instant k (seq k + 1; the start report is 0); a
-                # controller event at instant k comes before that instant's measurement
-                seq = round(ev.t_measured / dt) + 1
-                handle(planner.feedback(ev.arm, ev.q, now, seq=seq), now)
-            elif isinstance(ev, sim_events.Started):
-                path = sim.planned_path(ev.arm)
-                if path is not None and len(path):  # its true configurations, in one batch
-                    cell.arms[cell.arm_index(ev.arm)].kin.prefetch_sphere_centres(path)
-                lab, origin = labels.get((ev.arm, ev.cmd_id), (ev.cmd_id, "app"))
-                open_box[ev.arm] = (ev.cmd_id, ev.t_start)
-            elif isinstance(ev, sim_events.Done):
-                if ev.arm in open_box:
-                    cid, t0 = open_box.pop(ev.arm)
-                    lab, origin = labels.get((ev.arm, cid), (cid, "app"))
-                    chart.append(ChartBox(ev.arm, lab, origin, t0, ev.t))
-                # reports measured before this instant (seq <= k) show the arm mid-motion
-                done_seq = round(ev.t / dt)
-                handle(planner.motion_done(ev.arm, ev.cmd_id, now, seq=done_seq), now)
-            elif isinstance(ev, sim_events.Failed):
-                open_box.pop(ev.arm, None)
-                fail_seq = round(ev.t / dt)
-                handle(planner.motion_failed(ev.arm, ev.cmd_id, ev.reason, now, fail_seq), now)
+        arrived = sim.advance(now)
+        if link is not None:
+            arrived = [
+                ev
+                for ev in arrived
+                if not (isinstance(ev, sim_events.Feedback) and link.drops_report(ev.arm, now))
+            ]
+            if late_orders and not link.planner_stalled(now):
+                for act in [a for a in late_orders if not link.cuts_orders(a.arm, now)]:
+                    late_orders.remove(act)
+                    deliver(act, now)
+            if link.planner_stalled(now):
+                backlog.extend(arrived)
+                if check_invariants and planner.method.reserves:
+                    check(now)
+                if on_step is not None and on_step(now, sim, planner):
+                    break
+                continue
+            arrived = backlog + arrived
+            backlog.clear()
+        for ev in arrived:
+            process(ev, now)
         handle(planner.tick(now), now)
         feed_programs(now)
         if check_invariants and planner.method.reserves:
-            problems = planner.check_invariants({a.name: sim.q(a.name) for a in config.arms})
-            if realtime is not None:
-                problems += _guard_truth(realtime, cell, planner, now)
-            if problems:
-                violations += 1
-                if not first_violation:
-                    first_violation = f"t={now:.2f}s: " + "; ".join(problems)
+            check(now)
         if (
             all(not steps for steps in pending.values())
             and all(app_ids[a] <= done_ids[a] for a in programs)
