@@ -91,6 +91,14 @@ class ControllerBackend(Protocol):
         """The controller's time (s) — the clock of ``t`` in reports and of authority expiry."""
         ...
 
+    def reply_time(self) -> float | None:
+        """The controller's time (s) a reply is stamped with (``t``): a time between receiving
+        the request and sending the reply, on the clock of the reports' ``t``, so that the
+        planner's round trips bound the offset (``docs/protocol.md`` §7).  A controller whose
+        clock is steady returns :meth:`now`; None for one that cannot stamp replies on the
+        reports' clock (its replies carry no ``t``: no round trip, no guarded release)."""
+        ...
+
     def joint_position(self) -> FloatArray:
         """Measured joint angles q (rad), shape (nq,)."""
         ...
@@ -403,6 +411,10 @@ class EndpointCore:
         except Exception as err:  # never crash on input: a bug here answers NG
             log.exception("%s: session %d: %s failed", self.arm, s.number, msg.op)
             reply = m.Reply.fail(msg.id, ReturnId.NG, f"internal error: {type(err).__name__}")
+        # stamped with the controller's clock: the planner's round trips bound the offset
+        stamp = self.backend.reply_time()
+        if stamp is not None:
+            reply = reply.model_copy(update={"t": max(stamp, 0.0)})
         out: list[EndpointOutput] = [Send(s.number, encode(reply))]
         ended, self._ended = self._ended, []
         for e in ended:

@@ -870,6 +870,11 @@ class Reply(Message):
     """``hello``'s result."""
     status: PlannerStatus | None = None
     """``getStatus``'s result."""
+    t: Seconds | None = None
+    """A controller endpoint's reply: its clock (s) when it answered, the same clock as its
+    reports' ``t``.  The planner bounds the clock offset from round trips with it (the reply to
+    a request sent at planner time ``t_sent`` and received at ``t_received`` was made in
+    between), and from that each report's age (``docs/protocol.md`` §7)."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:

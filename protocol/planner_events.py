@@ -94,7 +94,9 @@ class StateChanged:
     state: ArmStateName
 
 
-FaultCode = Literal["stale_feedback", "left_reservation", "unknown_position", "controller_failed"]
+FaultCode = Literal[
+    "stale_feedback", "left_reservation", "unknown_position", "controller_failed", "clock_mismatch"
+]
 
 
 @dataclass(frozen=True)

@@ -155,6 +155,9 @@ class _SimBackend:
     def now(self) -> float:
         return self._server.sim_time
 
+    def reply_time(self) -> float:
+        return self._server.clock
+
     def joint_position(self) -> FloatArray:
         return self._server.sim.q(self.arm)
 
@@ -380,6 +383,21 @@ class SimServer:
     def sim_time(self) -> float:
         """Sim time (s) of the last simulated sampling instant (0 before the first)."""
         return max(self.sim.t, 0.0)
+
+    @property
+    def clock(self) -> float:
+        """The controllers' clock (s): the sim time the simulation is due at, ``speed`` times
+        the wall time since the start, and never behind :attr:`sim_time`.
+
+        Replies are stamped with it.  The physics (``sim_time``, the reports' clock) runs behind
+        it when the host is loaded and catches up in bursts; stamped with ``sim_time``, a reply
+        would make the planner's round trips follow that jitter and see a clock mismatch.  A
+        report measured at ``sim_time`` is never later than this clock, so the offset measured
+        from it bounds each report's age from above (the safe side)."""
+        if not self._started:
+            return self.sim_time
+        wall = self._wall_end if self._wall_end is not None else time.monotonic()
+        return max(self.speed * (wall - self._wall0), self.sim_time)
 
     async def start(self) -> None:
         """Bind every arm's listener, simulate instant 0 and start the clock."""

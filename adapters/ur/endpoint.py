@@ -116,6 +116,13 @@ class UrBackend:
     def now(self) -> float:
         return self.ep.now()
 
+    def reply_time(self) -> float | None:
+        # The reports' clock is the controller's (RTDE ``timestamp``); the adapter only
+        # extrapolates it between samples, late by the RTDE read latency and jittering with it,
+        # which the planner's round trips would take for a clock mismatch.  No stamp: no round
+        # trip, so the planner gives this arm no guarded release (docs/adapters.md).
+        return None
+
     def joint_position(self) -> FloatArray:
         return np.array(self.last.q)
 

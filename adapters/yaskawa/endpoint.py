@@ -117,6 +117,9 @@ class YaskawaBackend:
     def now(self) -> float:
         return self.ep.now()
 
+    def reply_time(self) -> float:
+        return self.ep.now()
+
     def joint_position(self) -> FloatArray:
         return np.array(self.last.q)
 

@@ -70,6 +70,7 @@ from cospace.server.core import intsets, put_back
 from cospace.server.core.actions import Action, Notify, Release, Stop
 from cospace.server.core.arm_state import HoldReason, Trigger, may_release, transition
 from cospace.server.core.cell_model import CellModel, OutOfWorkspace
+from cospace.server.core.feedback_clock import ClockMismatch, FeedbackClock
 from cospace.server.core.paths import PathError, PathSweep
 from cospace.server.core.probe import OccupancyProbe
 from cospace.server.core.reservations import ReservationTable
@@ -134,6 +135,14 @@ class ArmRecord:
     """A used report has shown the arm moving since the command in flight was released."""
     frozen: bool = False
     """``stale`` because reports stopped changing while a motion should be moving."""
+    clock: FeedbackClock = field(default_factory=FeedbackClock)
+    """The bound on the controller's clock offset (``server/core/feedback_clock.py``), from the
+    round trips and the stamped reports."""
+    t_report: float | None = None
+    """Controller time (s) of the last used report, when the caller gave one: its age is then
+    measured (:meth:`Planner.feedback_age`), not declared."""
+    clock_fault: bool = False
+    """A ``clock_mismatch`` Fault is active: the offset is unknown until the next round trip."""
     authorities: bool = True
     """The arm's controller enforces movement authorities (the emulator does; an endpoint that
     says otherwise in its ``hello`` reply gets no guarded release: whole-path only)."""
@@ -223,8 +232,21 @@ class Planner:
         out.extend(self._dispatch(now))
         return out
 
-    def feedback(self, arm: str, q: FloatArray, now: float, seq: int | None = None) -> list[Action]:
+    def feedback(
+        self,
+        arm: str,
+        q: FloatArray,
+        now: float,
+        seq: int | None = None,
+        t_controller: float | None = None,
+    ) -> list[Action]:
         """Joint angles ``q`` (rad) reported by ``arm``'s controller, received at ``now``.
+
+        ``t_controller``: the controller's time (s) of the measurement (``reportFeedback``'s
+        ``t``).  With it, the report's age is measured (:meth:`feedback_age`; round trips from
+        :meth:`clock_round_trip` bound the offset); a stamp that contradicts what was measured
+        of the clock raises ``Fault(clock_mismatch)`` and leaves the age unknown (``inf``: a
+        guarded arm is held) until the next round trip.
 
         ``seq``, when the controller numbers its reports in measurement order, lets duplicated
         or reordered reports be dropped (a report not newer than the last one used is
@@ -250,6 +272,8 @@ class Planner:
                 return out  # duplicate or out of order: already superseded
             rec.last_seq = seq
         rec.t_feedback = now
+        if t_controller is not None:
+            out.extend(self._stamped(rec, t_controller, now))
         unchanged = rec.q_report is not None and _same_q(qa, rec.q_report)
         if rec.frozen:
             if unchanged:
@@ -270,6 +294,64 @@ class Planner:
             out.extend(self._check_standing(rec, qa))
         out.extend(self._dispatch(now))
         return out
+
+    def _stamped(self, rec: ArmRecord, t_controller: float, now: float) -> list[Action]:
+        """A used report measured at controller time ``t_controller``, arrived at ``now``."""
+        try:
+            rec.clock.report(t_controller, now)
+        except (ClockMismatch, ValueError) as err:
+            rec.clock = FeedbackClock(rec.clock.drift)  # unknown until the next round trip
+            rec.t_report = None
+            if rec.clock_fault:
+                return []
+            rec.clock_fault = True
+            self.stats.faults += 1
+            why = f"{err}: feedback age unknown until the next round trip"
+            return [Notify(rec.name, Fault("clock_mismatch", why))]
+        rec.t_report = t_controller
+        return []
+
+    def clock_round_trip(
+        self, arm: str, t_sent: float, t_controller: float, t_received: float
+    ) -> list[Action]:
+        """A request to ``arm``'s controller sent at planner time ``t_sent`` was answered with
+        the controller's time ``t_controller`` and received at ``t_received`` (s): the clock
+        offset's bound is tightened (:class:`~cospace.server.core.feedback_clock.FeedbackClock`).
+        A contradiction raises ``Fault(clock_mismatch)`` and starts the bound afresh from this
+        round trip; a round trip that agrees clears the fault."""
+        rec = self._by_name[arm]
+        out: list[Action] = []
+        try:
+            rec.clock.round_trip(t_sent, t_controller, t_received)
+        except ClockMismatch as err:
+            rec.clock = FeedbackClock(rec.clock.drift)
+            rec.clock.round_trip(t_sent, t_controller, t_received)
+            rec.t_report = None
+            if not rec.clock_fault:
+                rec.clock_fault = True
+                self.stats.faults += 1
+                why = f"{err}: the offset is measured afresh"
+                out.append(Notify(rec.name, Fault("clock_mismatch", why)))
+            return out
+        if rec.clock_fault:
+            rec.clock_fault = False
+            out.append(Notify(rec.name, Fault("clock_mismatch", "clock agrees", active=False)))
+        return out
+
+    def feedback_age(self, rec: ArmRecord, now: float) -> float:
+        """Upper bound (s) on the age at planner time ``now`` of ``rec``'s last used report.
+
+        Measured when the reports carry the controller's time: ``now`` minus the earliest
+        planner time the report can have been measured at (``inf`` before a round trip has
+        bounded the offset, or after a ``clock_mismatch``).  A caller that gives reports no
+        controller time (a test, an embedding without clocks) gets the declared bound: time
+        since arrival plus ``timing.feedback_delay_s``."""
+        if rec.t_report is not None:
+            return max(0.0, now - rec.clock.measured_at(rec.t_report, now))
+        if rec.clock_fault or rec.clock.last_report is not None:
+            return math.inf
+        t_seen = rec.t_feedback if rec.t_feedback is not None else now
+        return max(0.0, now - t_seen) + self.timing.feedback_delay_s
 
     def _resume(self, rec: ArmRecord, now: float, *, dispatch: bool = True) -> list[Action]:
         """Feedback is live again: clear the arm's ``stale`` hold (and release what may go)."""

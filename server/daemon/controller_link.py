@@ -47,6 +47,9 @@ log = logging.getLogger("cospace.link")
 REQUEST_TIMEOUT_S = 5.0
 """How long (wall s) a forwarded request may wait for the controller's reply."""
 STILL_POLL_S = 0.05
+CLOCK_PROBE_S = 1.0
+"""Wall seconds between the link's clock probes (a ``getState`` round trip); the offset's
+bound widens by the drift bound (100 ppm) in between: 0.1 ms."""
 """Period (wall s) of ``getState`` polls while waiting for a standing arm after a reconnect."""
 
 
@@ -64,6 +67,11 @@ class ControllerLink:
         self._writer: asyncio.StreamWriter | None = None
         self._next_id = 0
         self._pending: dict[str, asyncio.Future[m.Reply]] = {}
+        self._sent_at: dict[str, float] = {}
+        """Request id -> planner time (s) it was written: its reply's ``t`` (the controller's
+        clock) makes a round trip (``Planner.clock_round_trip``)."""
+        self.round_trips = 0
+        """Round trips measured (every reply that carries the controller's time)."""
         self._released: set[str] = set()
         self._task: asyncio.Task[None] | None = None
         self._withhold_feedback = False
@@ -183,13 +191,31 @@ class ControllerLink:
             authorities = reply.session is not None and reply.session.authorities is True
             d = self.daemon
             d.carry_out(d.core.link_up(self.arm, d.now(), authorities=authorities))
-            if had_motion:
-                await self._wait_standing()
-            await reader_task
+            probe = asyncio.get_running_loop().create_task(self._probe_clock())
+            try:
+                if had_motion:
+                    await self._wait_standing()
+                await reader_task
+            finally:
+                probe.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await probe
         finally:
             reader_task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await reader_task
+
+    async def _probe_clock(self) -> None:
+        """A round trip every :data:`CLOCK_PROBE_S` (``getState``; every other reply counts
+        too): the controller's clock offset stays tightly bounded while the link is quiet."""
+        while self.connected:
+            await asyncio.sleep(CLOCK_PROBE_S)
+            try:
+                await self.request(m.GetState(id=self._new_id("clock")))
+            except TimeoutError:
+                continue
+            except ConnectionError:
+                return
 
     async def _wait_standing(self) -> None:
         """After a reconnect: withhold feedback until the controller reports the arm still."""
@@ -215,6 +241,7 @@ class ControllerLink:
             if not fut.done():
                 fut.set_exception(ConnectionError("controller link lost"))
         self._pending.clear()
+        self._sent_at.clear()
         self._released.clear()
         if was and not self._closing:
             self.daemon.carry_out(self.daemon.core.link_lost(self.arm, self.daemon.now()))
@@ -224,10 +251,12 @@ class ControllerLink:
         self._next_id += 1
         return f"{kind}-{self._next_id}"
 
-    def _write(self, msg: m.Message) -> None:
+    def _write(self, msg: m.RequestBase) -> None:
         if self._writer is None:
             raise ConnectionError("not connected")
-        self._writer.write(encode(msg))
+        data = encode(msg)
+        self._sent_at[str(msg.id)] = self.daemon.now()
+        self._writer.write(data)
 
     async def request(self, req: m.RequestBase) -> m.Reply:
         """Send ``req`` and wait for its reply (``TimeoutError`` after REQUEST_TIMEOUT_S)."""
@@ -366,10 +395,17 @@ class ControllerLink:
             )
             return []
         if isinstance(msg, m.Reply):
-            fut = self._pending.get(str(msg.re))
+            key = str(msg.re)
+            t_sent = self._sent_at.pop(key, None)
+            out: list[DaemonOutput] = []
+            if msg.t is not None and t_sent is not None:
+                d = self.daemon
+                self.round_trips += 1
+                out = d.core.clock_round_trip(self.arm, t_sent, msg.t, d.now())
+            fut = self._pending.get(key)
             if fut is not None and not fut.done():
                 fut.set_result(msg)
-            return []
+            return out
         self.reports += 1
         d = self.daemon
         now = d.now()
@@ -384,7 +420,7 @@ class ControllerLink:
                     seq = None
                 else:
                     self._seq_planner = seq
-                return core.feedback(self.arm, q, msg.seq, now, seq)
+                return core.feedback(self.arm, q, msg.seq, now, seq, t_controller=msg.t)
             case m.ReportDone():
                 self._released.discard(str(msg.cmd))
                 done_seq = self._completion_seq(msg.feedbackSeq)

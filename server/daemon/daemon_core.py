@@ -460,7 +460,8 @@ class DaemonCore:
                 s, m.Reply.fail(wire_id, ReturnId.NOT_CONNECTED, f"controller: {error}")
             )
         else:
-            self.send_message(s, reply.model_copy(update={"re": wire_id}))
+            # the controller's clock stamp is the planner's business, not the application's
+            self.send_message(s, reply.model_copy(update={"re": wire_id, "t": None}))
         return self._take()
 
     def _line(self, s: SessionState, line: bytes) -> None:
@@ -911,12 +912,19 @@ class DaemonCore:
         return self._take()
 
     def feedback(
-        self, arm: str, q: FloatArray, seq: int | None, now: float, planner_seq: int | None
+        self,
+        arm: str,
+        q: FloatArray,
+        seq: int | None,
+        now: float,
+        planner_seq: int | None,
+        t_controller: float | None = None,
     ) -> list[DaemonOutput]:
-        """A feedback report of ``arm`` (q in rad; ``seq`` as the controller numbered it):
-        observers get every :data:`POSITION_EVENT_EVERY`-th as a ``position`` event; the planner
-        gets it under ``planner_seq`` unless that is None (withheld after a reconnect until the
-        arm is seen standing)."""
+        """A feedback report of ``arm`` (q in rad; ``seq`` as the controller numbered it;
+        ``t_controller`` its measurement time on the controller's clock, s): observers get every
+        :data:`POSITION_EVENT_EVERY`-th as a ``position`` event; the planner gets it under
+        ``planner_seq`` unless that is None (withheld after a reconnect until the arm is seen
+        standing)."""
         self._now = now
         self.q_latest[arm] = q
         self._fb_count[arm] += 1
@@ -927,7 +935,18 @@ class DaemonCore:
                 for s in observers:
                     self.send(s, data)
         if planner_seq is not None:
-            self.apply(self.planner.feedback(arm, q, now, seq=planner_seq))
+            self.apply(
+                self.planner.feedback(arm, q, now, seq=planner_seq, t_controller=t_controller)
+            )
+        return self._take()
+
+    def clock_round_trip(
+        self, arm: str, t_sent: float, t_controller: float, t_received: float
+    ) -> list[DaemonOutput]:
+        """A reply from ``arm``'s controller stamped ``t_controller`` (its clock) to a request
+        sent at planner time ``t_sent`` and received at ``t_received`` (s)."""
+        self._now = t_received
+        self.apply(self.planner.clock_round_trip(arm, t_sent, t_controller, t_received))
         return self._take()
 
     def motion_done(

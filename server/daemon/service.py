@@ -28,6 +28,7 @@ import contextlib
 import ipaddress
 import logging
 import ssl
+import time
 from collections.abc import Iterable
 from typing import TYPE_CHECKING
 
@@ -219,14 +220,17 @@ class PlannerDaemon:
 
     # ------------------------------------------------------------------- clock
     def now(self) -> float:
-        """Planner time (s): loop time since start, times ``time_scale``."""
-        return (asyncio.get_running_loop().time() - self._t0) * self.time_scale
+        """Planner time (s): monotonic time since start, times ``time_scale``.  Read fresh (not
+        the loop's cached time, which uvloop keeps at millisecond steps of a coarse clock): the
+        controller round trips measured with it bound the clock offset, and a coarse time would
+        make a bound that a steady clock contradicts."""
+        return (time.monotonic() - self._t0) * self.time_scale
 
     # --------------------------------------------------------------- lifecycle
     async def start(self) -> None:
         """Listen, connect to the controllers, start ticking."""
         loop = asyncio.get_running_loop()
-        self._t0 = loop.time()
+        self._t0 = time.monotonic()
         self.carry_out(self.core.start(self.now()))  # reads the journal before anything else
         net = self.config.network
         ssl_ctx: ssl.SSLContext | None = None

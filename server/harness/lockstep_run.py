@@ -39,6 +39,10 @@ STOP_REGION_STRIDE = 4
 """Every how many samples of an arm's true stop region the ground truth checks (samples are
 ``max_speed * dt`` = 1 mm apart at the paper cell's 100 mm/s, so 4 mm)."""
 
+CLOCK_PROBE_S = 1.0
+"""How often (s) the run measures a round trip to each controller, as the daemon does
+(``server/daemon/controller_link.py``); in lockstep the controllers' clock is the planner's."""
+
 PUT_TOLERANCE = 0.01
 """Joint distance (rad, max-norm) from the pose an arm was last put at beyond which it counts
 as not having ended there (the controller's IK tolerance and end-of-motion settling are far
@@ -252,7 +256,7 @@ def run_programs(
             # numbered by measurement instant k (seq k + 1; the start report is 0); a
             # controller event at instant k comes before that instant's measurement
             seq = round(ev.t_measured / dt) + 1
-            handle(planner.feedback(ev.arm, ev.q, now, seq=seq), now)
+            handle(planner.feedback(ev.arm, ev.q, now, seq=seq, t_controller=ev.t_measured), now)
         elif isinstance(ev, sim_events.Started):
             path = sim.planned_path(ev.arm)
             if path is not None and len(path):  # its true configurations, in one batch
@@ -291,8 +295,11 @@ def run_programs(
     }
     for arm in config.arms:
         put_true[arm.name] = sim.q(arm.name).copy()
-        handle(planner.feedback(arm.name, sim.q(arm.name), 0.0, seq=0), 0.0)
+        # the controllers' clock is the simulation's: a round trip bounds the offset to 0
+        handle(planner.clock_round_trip(arm.name, 0.0, 0.0, 0.0), 0.0)
+        handle(planner.feedback(arm.name, sim.q(arm.name), 0.0, seq=0, t_controller=0.0), 0.0)
     feed_programs(0.0)
+    clock_every = max(1, round(CLOCK_PROBE_S / dt))
     k = 0
     finished = False
     while k * dt < t_max:
@@ -320,6 +327,10 @@ def run_programs(
             backlog.clear()
         for ev in arrived:
             process(ev, now)
+        if k % clock_every == 0:  # as the daemon probes each controller's clock
+            for arm in config.arms:
+                if link is None or not link.cuts_orders(arm.name, now):
+                    handle(planner.clock_round_trip(arm.name, now, now, now), now)
         handle(planner.tick(now), now)
         feed_programs(now)
         if check_invariants and planner.method.reserves:

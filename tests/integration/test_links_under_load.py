@@ -148,11 +148,11 @@ async def test_a_crashing_link_task_is_logged_and_restarted(
     if where == "in a connection":
         original_feedback = rig.d.core.feedback
 
-        def feedback(arm: str, q: Any, *args: Any) -> Any:
+        def feedback(arm: str, q: Any, *args: Any, **kwargs: Any) -> Any:
             if arm == "arm1" and boom:
                 boom.pop()
                 raise RuntimeError("injected bug in the feedback path")
-            return original_feedback(arm, q, *args)
+            return original_feedback(arm, q, *args, **kwargs)
 
         monkeypatch.setattr(rig.d.core, "feedback", feedback)
     else:  # the connection ends, and reporting the loss fails: the task itself dies
@@ -190,10 +190,10 @@ async def test_a_link_task_that_keeps_crashing_backs_off(
     link = rig.d.links["arm2"]
     original = rig.d.core.feedback
 
-    def feedback(arm: str, q: Any, *args: Any) -> Any:
+    def feedback(arm: str, q: Any, *args: Any, **kwargs: Any) -> Any:
         if arm == "arm2":
             raise RuntimeError("injected bug on every report")
-        return original(arm, q, *args)
+        return original(arm, q, *args, **kwargs)
 
     monkeypatch.setattr(rig.d.core, "feedback", feedback)
     await asyncio.sleep(0.5)

@@ -52,9 +52,14 @@ async def _run_arm(client: Client, sc: Scenario, arm: str) -> float:
 
 
 async def run_through(
-    config: CellConfig, sc: Scenario, controllers: dict[str, tuple[str, int]]
+    config: CellConfig,
+    sc: Scenario,
+    controllers: dict[str, tuple[str, int]],
+    *,
+    ur_adapters: bool = False,
 ) -> float:
-    """The daemon on ``controllers`` and one client per arm running ``sc``: completion (s)."""
+    """The daemon on ``controllers`` and one client per arm running ``sc``: completion (s).
+    ``ur_adapters``: the controllers are UR adapters (their replies carry no clock stamp)."""
     daemon = PlannerDaemon(
         config, host="127.0.0.1", port=0, controllers=controllers, time_scale=SPEED
     )
@@ -81,6 +86,11 @@ async def run_through(
         finally:
             for c in clients:
                 await c.close()
+        if ur_adapters:
+            # the UR adapter stamps no reply (its clock is extrapolated): no round trip, so no
+            # guarded release for its arms, and no clock_mismatch from extrapolation jitter
+            assert all(daemon.links[a].round_trips == 0 for a in controllers)
+            assert not any(r.clock_fault for r in daemon.planner.arms)
         return max(ends) - t0
     finally:
         await daemon.shutdown(drain_timeout=5.0)
@@ -103,7 +113,7 @@ async def test_the_ur_pair_scenario_through_the_ur_adapters_and_the_emulator(
             await ep.start()
             adapters.append(ep)
         ur_s = await run_through(
-            config, sc, {ep.arm.name: ("127.0.0.1", ep.port) for ep in adapters}
+            config, sc, {ep.arm.name: ("127.0.0.1", ep.port) for ep in adapters}, ur_adapters=True
         )
     finally:
         summaries: list[dict[str, Any]] = [await ep.stop() for ep in adapters]

@@ -36,6 +36,9 @@ class RecordingBackend:
     def now(self) -> float:
         return 12.5
 
+    def reply_time(self) -> float:
+        return 12.5
+
     def joint_position(self) -> np.ndarray:
         if self.explode:
             raise RuntimeError("boom")
@@ -400,3 +403,14 @@ def test_hello_says_when_the_controller_enforces_authorities(backend: RecordingB
     core = EndpointCore("arm1", backend, server_name="t", authorities=True)
     _, reply = _hello(core)
     assert reply.session is not None and reply.session.authorities is True
+
+
+def test_every_reply_carries_the_controllers_clock(core: EndpointCore) -> None:
+    """Replies are stamped with the backend's clock (``reply_time()``, 12.5 s here), refusals too:
+    the planner's round trips bound the clock offset from them."""
+    s, reply = _hello(core)
+    assert reply.t == 12.5
+    state = _reply(core.receive_data(s, _line({"id": 2, "op": "getState"})), s)
+    assert state.rc == ReturnId.OK and state.t == 12.5
+    refused = _reply(core.receive_data(s, _line({"id": 3, "op": "hello", "role": "observer"})), s)
+    assert refused.rc != ReturnId.OK and refused.t == 12.5

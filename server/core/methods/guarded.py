@@ -34,6 +34,7 @@ honouring the authority or the hold.  Lengths: m of tool path (``linear``) or ra
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -240,17 +241,18 @@ class Guarded(Timed):
         blocked = table.blocked_elements(rec.index, sweep.elements)
         if not np.any(blocked):
             return super().decide(rec, head, sweep, now)
-        guarded = self._guarded(rec, sweep, blocked)
+        guarded = self._guarded(rec, sweep, blocked, now)
         if guarded is not None:
             return Decision(go=(head, sweep), reserve=guarded)
         return super().decide(rec, head, sweep, now)
 
     def _guarded(
-        self, rec: ArmRecord, sweep: PathSweep, blocked: npt.NDArray[np.bool_]
+        self, rec: ArmRecord, sweep: PathSweep, blocked: npt.NDArray[np.bool_], now: float
     ) -> IntArray | None:
         """The elements to reserve for a guarded release of ``sweep``, or None (also for an
-        arm whose controller does not enforce movement authorities: whole-path only)."""
-        if not rec.authorities:
+        arm whose controller does not enforce movement authorities, or whose feedback age is
+        not bounded — no round trip yet, a clock mismatch: whole-path only)."""
+        if not rec.authorities or not math.isfinite(self.planner.feedback_age(rec, now)):
             return None
         p = self.planner
         owners = np.unique(p.table.owner[sweep.elements[blocked]])
@@ -383,8 +385,7 @@ class Guarded(Timed):
                 self._resume(rec, auth, now, out)
             return
         length = self._path_length(sw)
-        t_seen = rec.t_feedback if rec.t_feedback is not None else now
-        age = max(0.0, now - t_seen) + p.timing.feedback_delay_s
+        age = p.feedback_age(rec, now)
         reached = self._reached(rec, auth, length)
         limit = float(sw.s[auth.limit]) * length
         worst = reached + self._envelope(arm, sw, age, now)
