@@ -206,6 +206,10 @@ class GuardFaultRun:
             ctrl = sim.arm_controllers[rec.name]
             if ctrl.paused or not self._moving(rec.name, sim):
                 continue
+            leaving = [o.name for o in planner.arms if o.name != rec.name]
+            leaving = [n for n in leaving if self._moving(n, sim)]
+            if self.fault.kind == "dead" and not leaving:
+                continue  # no arm on its way out to stop dead yet
             self.onset, self.entering = now, rec.name
             kind = self.fault.kind
             if kind == "cut":
@@ -217,9 +221,8 @@ class GuardFaultRun:
                 self.window = (now, max(auth.expires + eps, now))
             elif kind == "dead":
                 self.end_at = now + planner.cell.config.timing.deadlock_fail_s + DEAD_GRACE_S
-                for other in planner.arms:
-                    if other.name != rec.name and self._moving(other.name, sim):
-                        sim.arm_controllers[other.name].halt()
+                for name in leaving:
+                    sim.arm_controllers[name].halt()
             self._watch[rec.name] = now
             return
 
