@@ -194,6 +194,7 @@ class ControllerLink:
             probe = asyncio.get_running_loop().create_task(self._probe_clock())
             try:
                 if had_motion:
+                    await self._stop_before_read_back()
                     await self._wait_standing()
                 await reader_task
             finally:
@@ -216,6 +217,25 @@ class ControllerLink:
                 continue
             except ConnectionError:
                 return
+
+    async def _stop_before_read_back(self) -> None:
+        """After a restart or a lost link, with the arm's position unknown: ``stop`` first.
+
+        The controller may still hold a motion the planner no longer knows as its own — paused
+        by a hold, latched by an expired authority, or queued — and a later ``resume`` (the arm
+        is resumed, not a motion) or the queue would run it unreserved.  Stopped, it brakes
+        along its path inside the reservation kept for it, every queued command is discarded
+        (``reportFailed``, ignored: those commands already failed), and only then is the arm
+        read back.  A refusal is logged; the arm is read back all the same (nothing is
+        released until it is seen standing)."""
+        try:
+            reply = await self.request(m.Stop(id=self._new_id("stop")))
+        except TimeoutError:
+            log.warning("%s: stop before read-back unanswered", self.arm)
+            return
+        if reply.rc != ReturnId.OK:
+            why = reply.error.reason if reply.error else reply.code
+            log.warning("%s: controller refused the stop before read-back: %s", self.arm, why)
 
     async def _wait_standing(self) -> None:
         """After a reconnect: withhold feedback until the controller reports the arm still."""

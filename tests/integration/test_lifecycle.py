@@ -107,6 +107,40 @@ async def test_stop_fails_queued_and_current(rig: Rig) -> None:
 
 
 # ------------------------------------------------------------------- controller side
+async def test_a_motion_left_paused_at_the_controller_is_stopped_when_the_link_is_back(
+    rig_factory: Callable[..., Rig],
+) -> None:
+    """A motion held at the controller (a guard's hold, an expired authority) when the link
+    drops is stopped before the arm is read back: else it would sit first in the controller's
+    queue, the next release behind it, and a later ``resume`` would run it unreserved."""
+    rig = await rig_factory(speed=10.0).start()
+    assert rig.sim is not None
+    rec = await rig.recorder()
+    app1 = await rig.app("arm1")
+    first = (await queue_moves(app1, "arm1", ["C12"]))[0]
+    await rec.wait_for(is_event("started", "arm1", cmd=first))
+    endpoint = rig.sim.endpoints["arm1"]
+    ctrl = endpoint.controller
+    async with asyncio.timeout(TIMEOUT_S):
+        while not ctrl.busy:
+            await asyncio.sleep(0.005)
+    ctrl.pause()  # held at the controller, as by the guard: it brakes and rests there
+    async with asyncio.timeout(TIMEOUT_S):
+        while ctrl.braking or not ctrl.paused:
+            await asyncio.sleep(0.005)
+    assert ctrl.busy  # the motion waits, paused
+    assert endpoint.owner is not None
+    endpoint.owner.writer.close()
+    failed = await rec.wait_for(is_event("failed", "arm1", cmd=first))
+    assert "controller link lost" in failed.reason
+    await rec.wait_for(is_event("fault", "arm1", code="controller_failed", active=False))
+    async with asyncio.timeout(TIMEOUT_S):
+        while ctrl.busy or ctrl.paused:  # stopped: nothing left to resume
+            await asyncio.sleep(0.005)
+    await rig.wait_ready()
+    await app1.wait_done(await app1.movePTPCartesianAbs(table3_X("arm1", "C11")), timeout=20.0)
+
+
 async def test_controller_link_cut_mid_motion(rig_factory: Callable[..., Rig]) -> None:
     rig = await rig_factory(speed=10.0).start()
     assert rig.sim is not None
