@@ -24,7 +24,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -167,24 +167,34 @@ class CoreServer:
                 await asyncio.sleep(0.01)
 
     async def close(self) -> None:
+        """The tap, then the daemon, then the controllers: each even if an earlier one failed
+        (that error is raised after).  A listener left open when the test's loop closes hangs
+        uvloop's ``Loop.close()`` under ``filterwarnings = error``: the ResourceWarning for the
+        unclosed handle is raised inside its walk over the handles, which then skips closing
+        it, and the loop waits on it forever."""
+        try:
+            await self._close_tap()
+        finally:
+            try:
+                if self.daemon is not None:
+                    await self.daemon.shutdown(drain_timeout=1.0)
+            finally:
+                if self.sim is not None:
+                    await self.sim.stop()
+
+    async def _close_tap(self) -> None:
         if self._tap is not None:
             self._tap.close()
-        for task in list(self._pumps):
+        for task in self._pumps:
             task.cancel()
-        for task in list(self._pumps):
-            with contextlib.suppress(asyncio.CancelledError, ConnectionError):
-                await task
+        ended = await asyncio.gather(*self._pumps, return_exceptions=True)
         for transport in list(self._transports):  # what is left unsent at the end is no one's
             transport.abort()
-        for handler in list(self._handlers):  # each closes its two ends before the loop ends
-            with contextlib.suppress(asyncio.CancelledError, ConnectionError):
-                await handler
-        if self.daemon is not None:
-            await self.daemon.shutdown(drain_timeout=1.0)
-        if self.sim is not None:
-            await self.sim.stop()
+        # each closes its two ends before the loop ends
+        ended += await asyncio.gather(*self._handlers, return_exceptions=True)
         if self._tap is not None:
             await self._tap.wait_closed()
+        _raise_unexpected(ended)
 
     def requests(self, arm: str, role: str = "application") -> list[m.RequestBase]:
         """Every request the ``role`` sessions of ``arm`` sent, in order."""
@@ -212,15 +222,17 @@ class CoreServer:
         finally:
             for task in pumps:
                 task.cancel()
-            for task in pumps:
-                with contextlib.suppress(asyncio.CancelledError, ConnectionError):
-                    await task
-                self._pumps.discard(task)
-            writer.close()
-            up_writer.close()
-            self._transports -= ends
-            if me is not None:
-                self._handlers.discard(me)
+            try:
+                for task in pumps:
+                    with contextlib.suppress(asyncio.CancelledError, ConnectionError):
+                        await task
+            finally:  # both ends closed whatever a pump raised
+                self._pumps.difference_update(pumps)
+                writer.close()
+                up_writer.close()
+                self._transports -= ends
+                if me is not None:
+                    self._handlers.discard(me)
 
     async def _upstream(
         self, s: TapSession, reader: asyncio.StreamReader, up: asyncio.StreamWriter
@@ -251,6 +263,8 @@ class CoreServer:
                             return
                         if isinstance(req, m.Hello):
                             s.role, s.arm = req.role, req.arm
+                    if up.is_closing():  # the daemon hung up (uvloop: a write would raise)
+                        return
                     up.write(line + b"\n")
                 else:
                     return  # over the tap's line limit: the daemon would end the session too
@@ -292,5 +306,16 @@ class CoreServer:
                     if obj.get("code") != "OK":
                         s.role = s.arm = None
                     out.extend(self.after_hello)
+            if writer.is_closing():  # the client hung up (uvloop: a write would raise)
+                return
             writer.write(b"".join(out))
             await writer.drain()
+
+
+def _raise_unexpected(ended: Iterable[object]) -> None:
+    """Raise the first error of ``ended`` (gathered results) that is not a hang-up or a cancel."""
+    for result in ended:
+        if isinstance(result, BaseException) and not isinstance(
+            result, asyncio.CancelledError | ConnectionError
+        ):
+            raise result
