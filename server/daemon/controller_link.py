@@ -272,11 +272,19 @@ class ControllerLink:
         return f"{kind}-{self._next_id}"
 
     def _write(self, msg: m.RequestBase) -> None:
-        if self._writer is None:
+        """Write ``msg``; ``ConnectionError`` when the connection is gone or going (a
+        controller that reset it: uvloop raises ``RuntimeError`` on such a write, asyncio
+        drops it silently; both are the link lost, which the read side reports)."""
+        w = self._writer
+        if w is None or w.is_closing():
             raise ConnectionError("not connected")
         data = encode(msg)
         self._sent_at[str(msg.id)] = self.daemon.now()
-        self._writer.write(data)
+        try:
+            w.write(data)
+        except RuntimeError as err:
+            self._sent_at.pop(str(msg.id), None)
+            raise ConnectionError(f"controller connection closed: {err}") from err
 
     async def request(self, req: m.RequestBase) -> m.Reply:
         """Send ``req`` and wait for its reply (``TimeoutError`` after REQUEST_TIMEOUT_S)."""
@@ -302,7 +310,13 @@ class ControllerLink:
         fut: asyncio.Future[m.Reply] = asyncio.get_running_loop().create_future()
         self._pending[cmd.id] = fut
         fut.add_done_callback(self._command_reply(cmd.id))
-        self._write(req)
+        try:
+            self._write(req)
+        except ConnectionError:
+            # the controller hung up under it: failed, as a command that found no link
+            self._pending.pop(cmd.id, None)
+            self._released.discard(cmd.id)
+            self._fail_later(cmd.id, "controller not connected")
 
     def send_control(self, req: m.RequestBase) -> None:
         """Send a control request (``pause``, ``resume``, ``stop``, ``setMovementAuthority``)
@@ -328,7 +342,11 @@ class ControllerLink:
                 log.log(level, "%s: controller refused %s: %s", self.arm, op, why)
 
         fut.add_done_callback(done)
-        self._write(req)
+        try:
+            self._write(req)
+        except ConnectionError:
+            self._pending.pop(key, None)
+            log.warning("%s: %s not sent: the controller connection is closing", self.arm, op)
 
     def new_request_id(self, kind: str) -> str:
         """A fresh id for a request the daemon sends on this link."""
