@@ -70,7 +70,12 @@ number their commands from the start again, so ids alone repeat across runs."""
 
 TIMEOUT_S = 30.0
 """Wall seconds any single wait of a run may take."""
-FAULTS = ("link cut mid-motion, restored", "app disconnect, commands queued", "daemon SIGKILL")
+FAULTS = (
+    "link cut mid-motion, restored",
+    "app disconnect, commands queued",
+    "daemon SIGKILL",
+    "daemon SIGKILL while an arm is held (guarded)",
+)
 
 
 @dataclass
@@ -443,9 +448,16 @@ def _audit(path: Path) -> list[dict[str, Any]]:
     return out
 
 
-async def sigkill_run(cell_file: Path, workdir: Path, speed: float = 1.0) -> TcpRun:
-    """``cospace serve`` killed with SIGKILL while arm1 moves, then started again."""
-    run = TcpRun(FAULTS[2])
+async def sigkill_run(
+    cell_file: Path, workdir: Path, speed: float = 1.0, *, held: bool = False
+) -> TcpRun:
+    """``cospace serve`` killed with SIGKILL while arm1 moves, then started again.
+
+    ``held``: under method ``guarded``, killed as soon as the guard holds an arm (its motion
+    released and paused at the controller); the restarted daemon must stop that motion before
+    it reads the arm back (the sim's log shows the ``stop``), else a later ``resume`` would run
+    it unreserved."""
+    run = TcpRun(FAULTS[3] if held else FAULTS[2])
     config = load_cell(cell_file)
     workdir.mkdir(parents=True, exist_ok=True)
     journal, audit = workdir / "journal.jsonl", workdir / "audit.jsonl"
@@ -467,6 +479,8 @@ async def sigkill_run(cell_file: Path, workdir: Path, speed: float = 1.0) -> Tcp
         serve_args = ["serve", "--cell", str(cell_file), "--port", str(port),
                       "--time-scale", str(speed), "--journal", str(journal),
                       "--audit-log", str(audit)]  # fmt: skip
+        if held:
+            serve_args += ["--method", "guarded"]
         for arm, arm_port in ports.items():
             serve_args += ["--controller", f"{arm}=127.0.0.1:{arm_port}"]
         first = await Proc(serve_args, workdir / "serve-1.log").start()
@@ -477,14 +491,24 @@ async def sigkill_run(cell_file: Path, workdir: Path, speed: float = 1.0) -> Tcp
                 await asyncio.sleep(0.02)
         a1 = await apps.connect(port, config, "arm1", "application")
         a2 = await apps.connect(port, config, "arm2", "application")
-        ids1 = await apps.queue(a1, ["C12", "C13", "C14", "C11"])
-        await apps.queue(a2, ["C22", "C23", "C24", "C21"])
-        t_started = await apps.wait_event(_is("started", "arm1", cmd=ids1[0]), TIMEOUT_S)
-        # past the controller's overhead: arm1 is moving when the daemon dies
-        overhead = config.timing.command_overhead_s / speed
-        await asyncio.sleep(max(0.0, t_started + overhead + 0.2 / speed - time.monotonic()))
-        await first.signal(signal.SIGKILL)
-        run.notes["killed_after_start_s"] = round(time.monotonic() - t_started, 3)
+        ids1 = await apps.queue(a1, ["C12", "C13", "C14", "C11"] * (2 if held else 1))
+        await apps.queue(a2, ["C22", "C23", "C24", "C21"] * (2 if held else 1))
+        held_arm = ""
+        if held:  # the first hold of the guard: killed at once, the motion paused there
+            await apps.wait_event(_is("held"), 4 * TIMEOUT_S)
+            ev = next(e for _, e in apps.events if _is("held")(e))
+            held_arm = str(ev.arm)
+            await first.signal(signal.SIGKILL)
+            run.notes["held_arm"] = held_arm
+            run.notes["held_reason"] = getattr(ev, "reason", "")
+        else:
+            t_started = await apps.wait_event(_is("started", "arm1", cmd=ids1[0]), TIMEOUT_S)
+            # past the controller's overhead: arm1 is moving when the daemon dies
+            overhead = config.timing.command_overhead_s / speed
+            await asyncio.sleep(max(0.0, t_started + overhead + 0.2 / speed - time.monotonic()))
+            await first.signal(signal.SIGKILL)
+            run.notes["killed_after_start_s"] = round(time.monotonic() - t_started, 3)
+        sim_log_at_kill = len((workdir / "sim.log").read_text(errors="replace"))
         await apps.settle()  # every waiter ends: done before the kill, or outcome unknown
         unknown = run.accepted - run.done - set(run.failed)
         run.notes["outcome_unknown_at_kill"] = len(unknown)
@@ -539,6 +563,13 @@ async def sigkill_run(cell_file: Path, workdir: Path, speed: float = 1.0) -> Tcp
         ):
             run.problems.append("the recovering fault was not cleared for the observer")
         run.hold_s = 0.0
+        if held:
+            after_kill = (workdir / "sim.log").read_text(errors="replace")[sim_log_at_kill:]
+            if f"{held_arm} stop" not in after_kill:
+                run.problems.append(
+                    f"the restarted daemon did not stop {held_arm}'s held motion before reading "
+                    "it back"
+                )
         await apps.close()
         await second.signal(signal.SIGTERM)
         await sim.signal(signal.SIGTERM)
@@ -563,6 +594,9 @@ async def tcp_matrix(cell_file: Path, runs: int, workdir: Path, speed: float = 5
         rows[0].add(await link_cut_run(config, cell, speed))
         rows[1].add(await app_disconnect_run(config, cell, speed))
         rows[2].add(await sigkill_run(cell_file, workdir / f"run-{i}", speed=min(speed, 1.0)))
+        rows[3].add(
+            await sigkill_run(cell_file, workdir / f"held-{i}", speed=min(speed, 1.0), held=True)
+        )
     return rows
 
 

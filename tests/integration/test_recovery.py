@@ -140,3 +140,18 @@ def test_daemon_sigkill_mid_motion_and_restart(tmp_path: Path) -> None:
     second = (tmp_path / "serve-2.log").read_text()
     assert "recovering:" in second and "recovery complete" in second
     assert "read back from its controller (standing)" in second
+
+
+def test_daemon_sigkill_while_an_arm_is_held_and_restart(tmp_path: Path) -> None:
+    """``guarded``: the daemon SIGKILLed at the guard's first hold (a motion released and paused
+    at its controller).  The restarted daemon stops that motion before it reads the arm back:
+    the run fails (its own check, or a timeout) if the paused motion is left to block the queue
+    or to run on a later resume."""
+    run = asyncio.run(sigkill_run(PAPER_CELL, tmp_path, speed=1.0, held=True))
+    detail: dict[str, Any] = {"problems": run.problems, "notes": run.notes}
+    assert run.problems == [], detail
+    assert run.collisions == 0 and not run.lost, detail
+    held = run.notes["held_arm"]
+    log = (tmp_path / "sim.log").read_text()
+    after_stop = log.rsplit(f"{held} stop", 1)[1]  # the restarted daemon's stop
+    assert f"{held} failed" in after_stop and "stopped" in after_stop, after_stop[:500]
