@@ -194,7 +194,7 @@ class GuardFaultRun:
         if self.onset is None and self.fault.entering:
             self._trigger(now, sim, planner)
         if self.fault.kind == "resume":
-            self._resume(now, sim, planner)
+            self._resume(now, sim)
         self._time_rest(now, sim)
         return self.end_at is not None and now >= self.end_at
 
@@ -226,7 +226,7 @@ class GuardFaultRun:
             self._watch[rec.name] = now
             return
 
-    def _resume(self, now: float, sim: RealtimeSim, planner: Planner) -> None:
+    def _resume(self, now: float, sim: RealtimeSim) -> None:
         if self._resumed:
             if self.moved_at is None and self._moving(self.entering, sim):
                 self.moved_at = now  # timed from here: its first motion while held
