@@ -21,8 +21,12 @@ from .conftest import Rig
 
 pytestmark = pytest.mark.asyncio
 
-GUARDED_SPEED = 10.0
-"""Times real time the guarded run goes at (the others at the rig's default)."""
+GUARDED_SPEED = 5.0
+"""Times real time the guarded run goes at (the others at the rig's default): the demo's.  The
+feedback age is measured, so every wall millisecond a loaded host adds to a report's way counts
+``GUARDED_SPEED`` times in planner time; at 10x beside a busy suite holds grew past
+``deadlock_fail_s`` (10 s planner, 1 s wall) and a motion was stopped (fail closed, but a
+failed command here)."""
 
 
 async def run_program(client: Client, arm: str, repeats: int) -> tuple[list[int], list[int]]:
