@@ -3,7 +3,7 @@
 
 :class:`SimServer` wraps a :class:`~cospace.sim_backend.realtime.RealtimeSim` (the lockstep
 simulator with pause / resume / stop) and drives it from the event loop's monotonic clock: sim time
-is ``speed * (loop.time() - t0)``.  Every few ms of wall time (:data:`LOOP_PERIOD_S`) the loop
+is ``speed * (time.monotonic() - t0)``.  Every few ms of wall time (:data:`LOOP_PERIOD_S`) the loop
 advances the simulator to that time in chunks of at most :data:`CHUNK_STEPS` sampling periods,
 yielding to the event loop between chunks, so MuJoCo work does not starve the sockets; a late
 loop catches up in whole sampling periods (no ground-truth check is ever skipped).
@@ -361,7 +361,6 @@ class SimServer:
         """The exception that ended the simulation loop, if one did."""
         self._loop_task: asyncio.Task[None] | None = None
         self._handlers: set[asyncio.Task[None]] = set()
-        self._t0_wall = 0.0
         self._wall0 = 0.0
         self._wall_end: float | None = None
         self._started = False
@@ -416,9 +415,7 @@ class SimServer:
                 if ep.server is not None:
                     ep.server.close()
             raise
-        loop = asyncio.get_running_loop()
         self._wall0 = time.monotonic()
-        self._t0_wall = loop.time()
         self._dispatch(self.sim.advance(0.0))
         self._loop_task = asyncio.create_task(self._run(), name="cospace-sim-loop")
         log.info(
@@ -501,11 +498,13 @@ class SimServer:
     # --- the clock --------------------------------------------------------------------------
 
     async def _run(self) -> None:
-        loop = asyncio.get_running_loop()
         dt = self.sim.dt
         try:
             while True:
-                target = self.speed * (loop.time() - self._t0_wall)
+                # the same clock as :attr:`clock` (not uvloop's coarse cached loop time, which may
+                # read up to a millisecond ahead of it): the physics never runs ahead of the
+                # clock replies are stamped with, so no report looks measured after its time
+                target = self.speed * (time.monotonic() - self._wall0)
                 # Count due sampling instants exactly as LockstepSim.advance does (in steps, not
                 # seconds), so a clock landing just before an instant cannot spin this loop.
                 while (until := next_chunk(self.sim.t, target, dt)) is not None:
