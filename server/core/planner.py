@@ -143,6 +143,9 @@ class ArmRecord:
     measured (:meth:`Planner.feedback_age`), not declared."""
     clock_fault: bool = False
     """A ``clock_mismatch`` Fault is active: the offset is unknown until the next round trip."""
+    clocked: bool = False
+    """The caller gives this arm's reports or round trips the controller's time: its age is
+    measured from then on (``inf`` whenever it cannot be), never declared again."""
     authorities: bool = True
     """The arm's controller enforces movement authorities (the emulator does; an endpoint that
     says otherwise in its ``hello`` reply gets no guarded release: whole-path only)."""
@@ -297,6 +300,7 @@ class Planner:
 
     def _stamped(self, rec: ArmRecord, t_controller: float, now: float) -> list[Action]:
         """A used report measured at controller time ``t_controller``, arrived at ``now``."""
+        rec.clocked = True
         try:
             rec.clock.report(t_controller, now)
         except (ClockMismatch, ValueError) as err:
@@ -320,6 +324,7 @@ class Planner:
         A contradiction raises ``Fault(clock_mismatch)`` and starts the bound afresh from this
         round trip; a round trip that agrees clears the fault."""
         rec = self._by_name[arm]
+        rec.clocked = True
         out: list[Action] = []
         try:
             rec.clock.round_trip(t_sent, t_controller, t_received)
@@ -348,7 +353,7 @@ class Planner:
         since arrival plus ``timing.feedback_delay_s``."""
         if rec.t_report is not None:
             return max(0.0, now - rec.clock.measured_at(rec.t_report, now))
-        if rec.clock_fault or rec.clock.last_report is not None:
+        if rec.clocked:
             return math.inf
         t_seen = rec.t_feedback if rec.t_feedback is not None else now
         return max(0.0, now - t_seen) + self.timing.feedback_delay_s
@@ -539,6 +544,13 @@ class Planner:
         out: list[Action] = [
             Notify(arm, Fault("controller_failed", "controller link restored", active=False))
         ]
+        # a new connection may be a new controller process or a rebooted controller, whose
+        # clock starts afresh: its offset is measured again, from the hello's round trip on
+        rec.clock = FeedbackClock(rec.clock.drift)
+        rec.t_report = None
+        if rec.clock_fault:
+            rec.clock_fault = False
+            out.append(Notify(arm, Fault("clock_mismatch", "a new connection", active=False)))
         out.extend(self._dispatch(now))
         return out
 

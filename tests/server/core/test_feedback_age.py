@@ -163,3 +163,16 @@ def test_a_reordered_report_is_no_clock_fault(cell: CellModel) -> None:
     # measured earlier, arrived later: dropped by its number before its stamp is looked at
     assert not _faults(p.feedback("arm1", q, 1.25, seq=4, t_controller=1.1))
     assert np.allclose(p.arm("arm1").q_report, q + 1e-3)
+
+
+def test_a_new_connection_measures_the_clock_afresh(cell: CellModel) -> None:
+    """A controller restarted (its clock from 0 again) behind a restored link is no clock
+    fault: the offset is measured again from the new connection's first round trip."""
+    p = _planner(cell)
+    rec = p.arm("arm1")
+    p.clock_round_trip("arm1", 100.0, 95.0, 100.001)
+    p.link_lost("arm1", 101.0)
+    p.link_restored("arm1", 102.0)
+    assert p.feedback_age(rec, 102.0) == math.inf  # measured, not declared, until a report
+    assert not _faults(p.clock_round_trip("arm1", 102.0, 0.5, 102.001))
+    assert not rec.clock_fault and rec.clock.known
