@@ -48,6 +48,18 @@ async def run_program(client: Client, arm: str, repeats: int) -> tuple[list[int]
     return ids, ends
 
 
+def _assert_age_measured(rig: Rig) -> None:
+    """Every reply carries the controller's clock: each arm's feedback age is measured, not
+    declared (a clock mismatch, which leaves it unknown until the next round trip, fails
+    closed)."""
+    for arm, link in rig.d.links.items():
+        assert link.round_trips >= 2, arm  # the hello, then every command and probe
+        rec = rig.d.planner.arm(arm)
+        age = rig.d.planner.feedback_age(rec, rig.d.now())
+        assert rec.t_report is not None or rec.clock_fault, arm
+        assert age >= 0.0 and (math.isfinite(age) or rec.clock_fault), (arm, age)
+
+
 async def test_table3_twice_both_arms_no_collision(rig: Rig) -> None:
     rec = await rig.recorder()
     apps = [await rig.app(arm) for arm in ("arm1", "arm2")]
@@ -69,16 +81,7 @@ async def test_table3_twice_both_arms_no_collision(rig: Rig) -> None:
     # the planner coordinated: at least one arm had to wait for the shared middle (C12/C22)
     assert rec.of("waiting") or any(e.origin != "app" for e in rec.of("started"))
     assert rig.d.planner.check_invariants() == []
-    # every reply carries the controller's clock: the feedback age is measured, not declared.
-    # (On a loaded host the emulator's physics falls behind its time scale and catches up in
-    # bursts, which the planner may see as a clock mismatch: the age is then unknown until the
-    # next round trip, fail closed.)
-    for arm, link in rig.d.links.items():
-        assert link.round_trips >= 2, arm  # the hello, then every command and probe
-        rec = rig.d.planner.arm(arm)
-        age = rig.d.planner.feedback_age(rec, rig.d.now())
-        assert rec.t_report is not None or rec.clock_fault, arm
-        assert age >= 0.0 and (math.isfinite(age) or rec.clock_fault), (arm, age)
+    _assert_age_measured(rig)
 
 
 def _slow_holding_paper_cell() -> CellConfig:
@@ -120,13 +123,4 @@ async def test_table3_twice_guarded_over_sockets(rig_factory: Callable[..., Rig]
         assert [e.cmd for e in rec.of("done", arm)] == arm_ids
         assert not rec.of("failed", arm) and not rec.of("rejected", arm)
     assert rig.d.planner.check_invariants() == []
-    # every reply carries the controller's clock: the feedback age is measured, not declared.
-    # (On a loaded host the emulator's physics falls behind its time scale and catches up in
-    # bursts, which the planner may see as a clock mismatch: the age is then unknown until the
-    # next round trip, fail closed.)
-    for arm, link in rig.d.links.items():
-        assert link.round_trips >= 2, arm  # the hello, then every command and probe
-        rec = rig.d.planner.arm(arm)
-        age = rig.d.planner.feedback_age(rec, rig.d.now())
-        assert rec.t_report is not None or rec.clock_fault, arm
-        assert age >= 0.0 and (math.isfinite(age) or rec.clock_fault), (arm, age)
+    _assert_age_measured(rig)
