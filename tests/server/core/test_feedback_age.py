@@ -19,7 +19,7 @@ from cospace.server.core.cell_model import CellModel
 from cospace.server.core.methods import Guarded
 from cospace.server.core.planner import ArmRecord, Planner
 from cospace.server.harness.apps import load_case
-from cospace.server.harness.lockstep_run import run_programs
+from cospace.server.harness.lockstep_run import RunResult, run_programs
 from cospace.server.harness.scenario_setup import start_configuration
 from cospace.sim_backend.realtime import InterruptibleController
 
@@ -85,35 +85,32 @@ def test_a_clock_that_contradicts_itself_is_a_fault_until_the_next_round_trip(
     assert math.isfinite(p.feedback_age(rec, 11.15))
 
 
+def _handover(paper: CellConfig, cell: CellModel, **kw: float) -> RunResult:
+    """The handover scenario (arm2 enters space arm1 is leaving) under ``guarded`` in lockstep;
+    ``kw``: ``run_programs``' ``feedback_delay_s``."""
+    case = load_case("handover")
+    return run_programs(
+        paper,
+        cell,
+        Guarded(),
+        case.programs,
+        case.q_start,
+        start_times=case.start_times,
+        t_max=case.t_max,
+        **kw,
+    )
+
+
 def test_an_arm_with_unknown_feedback_age_is_held_and_gets_no_guarded_release(
     paper: CellConfig, cell: CellModel, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The handover scenario, where arm2 enters space arm1 leaves: with the measured age the
     guard releases it guarded; with every age unknown (no round trip ever measured) no motion
     is released guarded, and every command still ends, collision-free."""
-    case = load_case("handover")
-    method = Guarded()
-    r = run_programs(
-        paper,
-        cell,
-        method,
-        case.programs,
-        case.q_start,
-        start_times=case.start_times,
-        t_max=case.t_max,
-    )
+    r = _handover(paper, cell)
     assert r.guarded_releases >= 1 and r.collisions == 0
     monkeypatch.setattr(Planner, "clock_round_trip", lambda self, *a: [])
-    method = Guarded()
-    r = run_programs(
-        paper,
-        cell,
-        method,
-        case.programs,
-        case.q_start,
-        start_times=case.start_times,
-        t_max=case.t_max,
-    )
+    r = _handover(paper, cell)
     assert r.guarded_releases == 0
     assert r.collisions == 0 and r.invariant_violations == 0, r.first_violation
     assert r.completed and not r.failed
@@ -128,21 +125,10 @@ def test_reports_later_than_declared_are_guarded_by_their_measured_age(
     holds too late, and the ground truth says so (measured: 0 against 25-176 steps flagged at
     0.3-0.6 s)."""
     assert paper.timing.feedback_delay_s < 0.1
-    case = load_case("handover")
     monkeypatch.setattr(InterruptibleController, "authorize", lambda self, *a: None)
 
     def violations() -> int:
-        r = run_programs(
-            paper,
-            cell,
-            Guarded(),
-            case.programs,
-            case.q_start,
-            start_times=case.start_times,
-            t_max=case.t_max,
-            feedback_delay_s=0.4,
-        )
-        return r.invariant_violations
+        return _handover(paper, cell, feedback_delay_s=0.4).invariant_violations
 
     assert violations() == 0
 
