@@ -89,6 +89,8 @@ not where the planner thinks (checked together with the reservation itself)."""
 DISAGREE_LIMIT = 3
 """Consecutive feedback reports outside the reservation before the arm is declared in fault
 (one late or reordered report is not enough)."""
+STAMP_WINDOW = 64
+"""Report intervals over which the stamps' error is measured (:attr:`ArmRecord.stamp_error`)."""
 FROZEN_EPS_RAD = 1e-7
 """Largest joint change (rad, max-norm) between two reports that still counts as *no change*.
 A stuck link or encoder repeats the same numbers exactly; a moving arm changes by orders of
@@ -141,6 +143,10 @@ class ArmRecord:
     t_report: float | None = None
     """Controller time (s) of the last used report, when the caller gave one: its age is then
     measured (:meth:`Planner.feedback_age`), not declared."""
+    stamp_error: deque[float] = field(default_factory=lambda: deque(maxlen=STAMP_WINDOW))
+    """How far (s) each of the last :data:`STAMP_WINDOW` report intervals (controller time)
+    lay from a whole number of feedback periods: the measured bound on the stamps' error that
+    :mod:`~cospace.server.core.brake_check` allows for."""
     clock_fault: bool = False
     """A ``clock_mismatch`` Fault is active: the offset is unknown until the next round trip."""
     clocked: bool = False
@@ -312,6 +318,11 @@ class Planner:
             self.stats.faults += 1
             why = f"{err}: feedback age unknown until the next round trip"
             return [Notify(rec.name, Fault("clock_mismatch", why))]
+        if rec.t_report is not None:
+            gap = t_controller - rec.t_report
+            period = self.timing.feedback_period_s
+            whole = max(round(gap / period), 1) if period > 0 else 1
+            rec.stamp_error.append(abs(gap - whole * period) if period > 0 else 0.0)
         rec.t_report = t_controller
         return []
 
@@ -548,6 +559,7 @@ class Planner:
         # clock starts afresh: its offset is measured again, from the hello's round trip on
         rec.clock = FeedbackClock(rec.clock.drift)
         rec.t_report = None
+        rec.stamp_error.clear()
         if rec.clock_fault:
             rec.clock_fault = False
             out.append(Notify(arm, Fault("clock_mismatch", "a new connection", active=False)))

@@ -112,6 +112,9 @@ class RunResult:
     """Holds the planner issued (``guarded``)."""
     resumes: int = 0
     guarded_releases: int = 0
+    strays: int = 0
+    """Held arms the guard stopped for straying from the declared stop profile (a hold late or
+    ignored, motion while held: ``guarded``)."""
     max_overrun_m: float = 0.0
     """Largest distance an arm was ever past its movement authority (ground truth)."""
     left_waiting: dict[str, str] = field(default_factory=dict)
@@ -389,6 +392,7 @@ def run_programs(
         holds=method.guard_stats.holds if isinstance(method, Guarded) else 0,
         resumes=method.guard_stats.resumes if isinstance(method, Guarded) else 0,
         guarded_releases=method.guard_stats.guarded_releases if isinstance(method, Guarded) else 0,
+        strays=method.guard_stats.strays if isinstance(method, Guarded) else 0,
         max_overrun_m=max(
             (max(c.max_overrun, 0.0) for c in realtime.arm_controllers.values()), default=0.0
         )

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -49,6 +49,7 @@ from cospace.robots.frames import MM
 from cospace.robots.stopping import StopData
 from cospace.server.core import intsets
 from cospace.server.core.actions import Action, Authorize, Hold, Notify, Resume, Stop
+from cospace.server.core.brake_check import BrakeCheck, BrakeProfile
 from cospace.server.core.methods.base import Decision
 from cospace.server.core.methods.timed import Timed
 from cospace.server.core.paths import PathSweep
@@ -102,6 +103,12 @@ class _Authority:
     plus the stop envelope the guard assumed (the declared stop profile)."""
     seen: tuple[float, float] | None = None
     """(time of the report, path position from it) of :meth:`Guarded._reached`'s last call."""
+    recent: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=3))
+    """(controller time s, path position) of the last stamped reports: the run-up a hold's
+    :class:`~cospace.server.core.brake_check.BrakeCheck` starts from."""
+    brake: BrakeCheck | None = None
+    """The reports since the last hold against the declared braking (None: not held, or the
+    arm's reports carry no controller time)."""
 
     @property
     def complete(self) -> bool:
@@ -387,6 +394,7 @@ class Guarded(Timed):
         length = self._path_length(sw)
         age = p.feedback_age(rec, now)
         reached = self._reached(rec, auth, length)
+        self._track(rec, auth)
         limit = float(sw.s[auth.limit]) * length
         worst = reached + self._envelope(arm, sw, age, now)
         if not auth.held and worst >= limit:
@@ -434,7 +442,9 @@ class Guarded(Timed):
             + t.feedback_period_s
         )
         why = None
-        if reached > auth.hold_bound + STRAY_TOLERANCE:
+        if auth.brake is not None and auth.brake.verdict is not None:
+            why = auth.brake.verdict
+        elif reached > auth.hold_bound + STRAY_TOLERANCE:
             why = (
                 f"past its declared stop profile after a hold ({reached - auth.hold_bound:.4f} "
                 "beyond where it had to stop)"
@@ -476,17 +486,48 @@ class Guarded(Timed):
         auth.seen = (rec.t_feedback, u * length)
         return max(u * length, float(sw.s[rec.progress]) * length)
 
+    def _track(self, rec: ArmRecord, auth: _Authority) -> None:
+        """Feed the arm's newest stamped report (its position projected on the path, as
+        :meth:`_reached` cached it) to the run-up and to the hold's brake check."""
+        t = rec.t_report
+        if t is None or auth.seen is None or auth.seen[0] != rec.t_feedback:
+            return
+        if auth.recent and auth.recent[-1][0] >= t:
+            return
+        auth.recent.append((t, auth.seen[1]))
+        if auth.brake is not None:
+            auth.brake.add(t, auth.seen[1])
+
+    def _brake_check(self, rec: ArmRecord, auth: _Authority, now: float) -> BrakeCheck | None:
+        """The check of the reports after a hold decided at planner time ``now``: braking
+        must have begun by ``now`` plus the declared hold latency, on the controller's clock
+        at the latest (the offset's lower bound); None when the arm's reports carry no
+        controller time or the offset is not bounded."""
+        if not rec.clocked or rec.t_report is None or not rec.clock.known:
+            return None
+        lo, _ = rec.clock.bounds(now)
+        stop = self._stop(rec.index)
+        sw = auth.sweep
+        profile = BrakeProfile(stop, self._speed_bound(rec.index, sw), sw.model != "joint")
+        jitter = max(rec.stamp_error, default=0.0)
+        check = BrakeCheck(now + stop.hold_latency_s - lo, profile, jitter)
+        for t, s in auth.recent:
+            check.add(t, s)
+        return check
+
     def _hold(
         self, rec: ArmRecord, auth: _Authority, now: float, why: str, out: list[Action]
     ) -> None:
         auth.held = True
         auth.hold_since = now
+        auth.brake = self._brake_check(rec, auth, now)
         self.guard_stats.holds += 1
         out.append(Hold(rec.name, why))
         out.append(Notify(rec.name, Held(rec.inflight_for, why)))
 
     def _resume(self, rec: ArmRecord, auth: _Authority, now: float, out: list[Action]) -> None:
         auth.held = False
+        auth.brake = None
         self.guard_stats.resumes += 1
         self.guard_stats.held_s += now - auth.hold_since
         out.append(Resume(rec.name))

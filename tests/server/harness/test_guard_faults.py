@@ -32,7 +32,7 @@ from cospace.server.harness.guard_faults import (
 from cospace.server.harness.lockstep_run import RunResult, run_programs
 from cospace.server.harness.verify import ScenarioGenerator, _bound
 from cospace.sim_backend.lockstep import LockstepSim
-from cospace.sim_backend.realtime import RealtimeSim
+from cospace.sim_backend.realtime import InterruptibleController, RealtimeSim
 
 ENTERING_SEED = 9
 HOLDING_SEED = 25
@@ -191,3 +191,47 @@ def test_the_matrix_reports_the_guarded_rows(paper: CellConfig, paper_cell: Cell
     assert "(measured, not judged)" in table and "(1 triggered)" in table
     with pytest.raises(ValueError, match="needs method guarded"):
         fault_matrix(paper, 1, 1, specs=specs[:1], cell=paper_cell)
+
+
+def test_an_ignored_hold_escalates_to_stop_within_the_latency_and_a_few_periods(
+    paper: CellConfig, paper_cell: CellModel, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The controller ignores ``pause`` and its movement authority (so nothing but the
+    planner's reports can tell): the reports show the arm not braking by the declared hold
+    latency plus at most three feedback periods (two when it was cruising into it), and the
+    planner stops it — long before it should have been at rest (latency + 1 s), and inside its
+    reservation."""
+    monkeypatch.setattr(InterruptibleController, "authorize", lambda self, *a: None)
+    res, hook, _ = _run(paper, paper_cell, GuardFault("ignore"), HOLDING_SEED)
+    assert hook.onset is not None
+    stops = [t for arm, t in hook.stops if arm == hook.entering]
+    assert stops, "the ignored hold was not escalated"
+    t = paper.timing
+    stop = paper.arms[0].stop
+    assert stop is not None
+    budget = stop.hold_latency_s + 3 * t.feedback_period_s + t.feedback_delay_s + 2 * 0.01
+    assert 0.0 < stops[0] - hook.onset <= budget + 1e-9, stops[0] - hook.onset
+    assert res.strays >= 1
+    assert hook.samples and hook.samples[0] < stop.hold_latency_s + 1.0 + budget
+    _safe(res)
+
+
+def test_an_ignored_hold_under_a_braking_authority_is_caught_when_the_arm_goes_on(
+    paper: CellConfig, paper_cell: CellModel
+) -> None:
+    """The controller ignores ``pause`` but brakes for its own movement authority: the reports
+    look like braking, so nothing is concluded until the authority is extended and the arm,
+    still unheld at its controller, speeds up: then it is stopped."""
+    res, hook, _ = _run(paper, paper_cell, GuardFault("ignore"), HOLDING_SEED)
+    assert res.strays >= 1 and any(arm == hook.entering for arm, _ in hook.stops)
+    _safe(res)
+
+
+def test_honest_holds_are_never_taken_for_strays(paper: CellConfig, paper_cell: CellModel) -> None:
+    """Holds honoured at the declared latency (both seeds' holds): no arm is stopped for
+    straying."""
+    for seed in (ENTERING_SEED, HOLDING_SEED):
+        res, _, _ = _run(paper, paper_cell, GuardFault("hold"), seed)
+        assert res.holds >= 1 or seed == ENTERING_SEED
+        assert res.strays == 0, res.failed
+        _safe(res)

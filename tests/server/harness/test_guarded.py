@@ -155,11 +155,28 @@ def test_either_channel_alone_keeps_the_entering_arm_short(
     assert r.invariant_violations == 0, r.first_violation
 
 
-def test_a_controller_ignoring_authority_and_hold_is_caught(
+def test_a_controller_ignoring_authority_and_hold_is_stopped_in_time(
     paper: CellConfig, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """A double fault (authority and hold both ignored): the reports show the arm not braking
+    within a few feedback periods of the hold, and the escalated ``stop`` keeps it inside its
+    reservation."""
     monkeypatch.setattr(InterruptibleController, "authorize", lambda self, *a: None)
     monkeypatch.setattr(InterruptibleController, "pause", lambda self: None)
+    r = _stop_leaving_arm_dead(paper)
+    assert r.collisions == 0
+    assert r.invariant_violations == 0, r.first_violation
+    assert r.strays >= 1 and r.failed
+
+
+def test_a_controller_ignoring_authority_hold_and_stop_is_caught(
+    paper: CellConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A triple fault: nothing the planner sends stops the entering arm, and the ground truth
+    says so."""
+    monkeypatch.setattr(InterruptibleController, "authorize", lambda self, *a: None)
+    monkeypatch.setattr(InterruptibleController, "pause", lambda self: None)
+    monkeypatch.setattr(InterruptibleController, "stop", lambda self: [])
     r = _stop_leaving_arm_dead(paper)
     assert r.invariant_violations > 0  # and a collision: nothing stopped the entering arm
     assert "reservation" in r.first_violation, r.first_violation
