@@ -32,6 +32,9 @@ from cospace.server.harness.latency import (
     run_relay,
 )
 
+WORKLOAD_TITLE = {"relay": "the relay", "table3": "Table 3 x2"}
+"""``--hold-workload`` choices and how the output names them."""
+
 COLD = (
     "admission_us: sweep and occupancy caches emptied before every submit (stencils and fixed "
     "occupancy kept: cell load); admission_repeat_us: the same moves from the sweep cache"
@@ -95,7 +98,15 @@ def run_hold_path(args: argparse.Namespace) -> int:
 
     async def main() -> None:
         result.update(
-            await demo(config, Path(args.cell).resolve(), "guarded", args.hold_speed, True)
+            await demo(
+                config,
+                Path(args.cell).resolve(),
+                "guarded",
+                args.hold_speed,
+                True,
+                args.hold_workload,
+                args.hold_turns,
+            )
         )
 
     run_loop(main())
@@ -105,6 +116,8 @@ def run_hold_path(args: argparse.Namespace) -> int:
         "completion_s": result["completion_s"],
         "collisions": result["collisions"],
         "speed": args.hold_speed,
+        "workload": args.hold_workload,
+        "turns": args.hold_turns,
         "conditions": cond.as_json(),
     }
     if args.json:
@@ -113,7 +126,10 @@ def run_hold_path(args: argparse.Namespace) -> int:
     for line in cond.lines():
         print(line)
     print(
-        f"Table 3 x2 under guarded over loopback TCP at {args.hold_speed:g}x real time: "
+        f"{WORKLOAD_TITLE[args.hold_workload]}"
+        f"{f' ({args.hold_turns} turns per arm)' if args.hold_workload == 'relay' else ''}"
+        " under guarded over loopback TCP at "
+        f"{args.hold_speed:g}x real time: "
         f"{result['completion_s']:.2f} s, {result['collisions']} collisions"
     )
     lines = hold_path_lines(result["daemon_hold_path"])
@@ -223,9 +239,22 @@ def register_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
     p.add_argument(
         "--hold-path",
         action="store_true",
-        help="only the daemon's share of the guarded method's holds: Table 3 x2 under guarded "
+        help="only the daemon's share of the guarded method's holds: a workload under guarded "
         "over loopback TCP (the demo's processes), input handled -> pause written, and the "
         "planner ticks' intervals",
+    )
+    p.add_argument(
+        "--hold-workload",
+        choices=sorted(WORKLOAD_TITLE),
+        default="relay",
+        help="--hold-path: relay (default: each arm enters right behind the other leaving, so "
+        "the guard holds moving arms) or table3 (Table 3 x2: its pauses go with their release)",
+    )
+    p.add_argument(
+        "--hold-turns",
+        type=int,
+        default=20,
+        help="--hold-path: turns at the spot per arm in the relay (default 20: about 200 s)",
     )
     p.add_argument(
         "--hold-speed",

@@ -81,16 +81,37 @@ async def _run_arm(client: Client, arm: str) -> float:
     return last
 
 
+WORKLOADS = ("table3", "relay")
+"""What the two applications run: the paper's Table 3 twice, or the relay
+(:mod:`cospace.server.harness.relay_workload`: each arm enters right behind the other leaving)."""
+WORKLOAD_START = {"table3": "table3", "relay": "relay"}
+"""The simulator's ``--start`` for each workload."""
+
+
+async def _run_relay(client: Client, arm: str, observer: Client, turns: int) -> float:
+    """Run ``arm``'s relay program of ``turns`` turns; return the planner time (s) of its last
+    ``taskDone``."""
+    from cospace.clients.apps.common import run_plan
+    from cospace.server.harness.relay_workload import relay_plans
+
+    plans = relay_plans(arm, turns)
+    await run_plan(client, plans, app="relay", observer=observer, task_timeout=600.0)
+    return float((await client.wait_task(plans[-1].name, timeout=600.0)).t)
+
+
 async def _run_programs(
     config: CellConfig,
     method: str,
     speed: float,
     controllers: dict[str, tuple[str, int]],
     deadline: float | None = None,
+    workload: str = "table3",
+    turns: int = 6,
 ) -> tuple[float, Any, dict[str, Any]]:
-    """The daemon on ``controllers``, two clients running Table 3: (completion s, the
-    planner's stats, the daemon's hold path); ``deadline`` (``time.monotonic``) for the arms'
-    positions to be known, else :data:`START_TIMEOUT_S` from now."""
+    """The daemon on ``controllers``, two clients running ``workload`` (:data:`WORKLOADS`):
+    (completion s, the planner's stats, the daemon's hold path); ``deadline``
+    (``time.monotonic``) for the arms' positions to be known, else :data:`START_TIMEOUT_S` from
+    now."""
     arms = list(controllers)
     daemon: PlannerDaemon | None = PlannerDaemon(
         config,
@@ -123,13 +144,24 @@ async def _run_programs(
             )
             for a in arms
         ]
+        observer = await connect(
+            "127.0.0.1",
+            daemon.port,
+            role="observer",
+            credential=config.network.observer_credential,
+            client="cospace-demo",
+        )
         t_start = daemon.now()
         try:
-            ends = await asyncio.gather(
-                *(_run_arm(c, a) for c, a in zip(clients, arms, strict=True))
-            )
+            if workload == "relay":
+                runs = [
+                    _run_relay(c, a, observer, turns) for c, a in zip(clients, arms, strict=True)
+                ]
+            else:
+                runs = [_run_arm(c, a) for c, a in zip(clients, arms, strict=True)]
+            ends = await asyncio.gather(*runs)
         finally:
-            for c in clients:
+            for c in [*clients, observer]:
                 await c.close()
         stats = daemon.planner.stats
         hold_path = daemon.hold_timing.summary()
@@ -200,10 +232,18 @@ async def demo_hses(config: CellConfig, method: str, speed: float) -> dict[str, 
 
 
 async def demo(
-    config: CellConfig, cell_path: Path, method: str, speed: float, quiet: bool
+    config: CellConfig,
+    cell_path: Path,
+    method: str,
+    speed: float,
+    quiet: bool,
+    workload: str = "table3",
+    turns: int = 6,
 ) -> dict[str, Any]:
-    """Run the demo on ``config`` (loaded from ``cell_path``, which the simulator process reads
-    too); returns the result object."""
+    """Run the demo's ``workload`` (:data:`WORKLOADS`) on ``config`` (loaded from
+    ``cell_path``, which the simulator process reads too); returns the result object."""
+    if workload not in WORKLOADS:
+        raise ValueError(f"workload: one of {', '.join(WORKLOADS)} (got {workload!r})")
     arms = [a.name for a in config.arms[:2]]
     ports = free_ports(len(arms))
     tmp = tempfile.mkdtemp(prefix="cospace-demo-")
@@ -218,7 +258,7 @@ async def demo(
         "--speed",
         str(speed),
         "--start",
-        "table3",
+        WORKLOAD_START[workload],
         "--summary-json",
         str(summary_path),
         "--log-level",
@@ -243,6 +283,8 @@ async def demo(
             speed,
             {a: ("127.0.0.1", p) for a, p in zip(arms, ports, strict=True)},
             deadline,
+            workload,
+            turns,
         )
     finally:
         if sim.returncode is None:
@@ -264,6 +306,7 @@ async def demo(
         "speed": speed,
         "wall_s": round(time.monotonic() - wall0, 2),
         "daemon_hold_path": hold_path,
+        "workload": workload,
         "transport": "TCP loopback: 2 applications -> planner daemon -> 2 controller endpoints",
     }
 

@@ -58,16 +58,25 @@ FloatArray = npt.NDArray[np.float64]
 
 EXIT_SIM_FAILED = 1
 """Exit status when the simulation loop failed or a listener could not be bound."""
-START_CHOICES = ("home", "table3")
+START_CHOICES = ("home", "table3", "relay")
 
 
 def start_configurations(cell: CellConfig, start: str) -> dict[str, FloatArray]:
     """Per-arm start q (rad) for ``--start``: {} for ``home``; for ``table3`` the IK of the
-    first Table 3 pose of each cell arm Table 3 names (ValueError if unreachable)."""
+    first Table 3 pose of each cell arm Table 3 names; for ``relay`` the IK of each paper-cell
+    arm's waiting pose of :mod:`~cospace.server.harness.relay_workload` (ValueError if
+    unreachable)."""
     if start == "home":
         return {}
     names = {a.name for a in cell.arms}
     out: dict[str, FloatArray] = {}
+    if start == "relay":
+        from cospace.server.harness.relay_workload import side
+
+        for arm in ("arm1", "arm2"):
+            if arm in names:
+                out[arm] = solve_start_q(cell, arm, tool_pose_mm_deg(*side(arm)))
+        return out
     for arm, program in TABLE3.items():
         if arm in names:
             out[arm] = solve_start_q(cell, arm, tool_pose_mm_deg(*program[0][1]))
