@@ -78,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
             "failed_commands",
             "deadlock_failures",
             "deadlock_scenarios",
+            "strays",
             "returns",
             "displaced_scenarios",
             "displaced_taken",
@@ -98,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
             )
         if rep.deadlock_seeds:
             print(f"  seeds with a deadlock failure: {out['deadlock_seeds']}")
+        if rep.failed_seeds:
+            print(f"  seeds with a failed command: {out['failed_seeds']}")
         for e in explained:
             for line in e.lines():
                 print(f"  {line}")

@@ -63,6 +63,11 @@ class VerifyReport:
     deadlock_scenarios: int = 0
     """Scenarios with at least one deadlock failure."""
     deadlock_seeds: list[int] = field(default_factory=list)
+    failed_seeds: list[int] = field(default_factory=list)
+    """Scenarios with at least one failed command (any reason)."""
+    strays: int = 0
+    """Held arms the guard stopped for straying from their declared stop profile (``guarded``;
+    with honest controllers every one is a false alarm)."""
     returns: int = 0
     """Displaced arms the planner sent back to their last commanded pose."""
     displaced_scenarios: int = 0
@@ -93,6 +98,8 @@ class VerifyReport:
             "deadlock_failures": self.deadlock_failures,
             "deadlock_scenarios": self.deadlock_scenarios,
             "deadlock_seeds": self.deadlock_seeds[:MAX_LISTED],
+            "failed_seeds": self.failed_seeds[:MAX_LISTED],
+            "strays": self.strays,
             "returns": self.returns,
             "displaced_scenarios": self.displaced_scenarios,
             "displaced_seeds": self.displaced_seeds[:MAX_LISTED],
@@ -272,6 +279,8 @@ def merge(reports: list[VerifyReport], cell: str, method: str) -> VerifyReport:
         rep.deadlock_failures += r.deadlock_failures
         rep.deadlock_scenarios += r.deadlock_scenarios
         rep.deadlock_seeds.extend(r.deadlock_seeds)
+        rep.failed_seeds.extend(r.failed_seeds)
+        rep.strays += r.strays
         rep.returns += r.returns
         rep.displaced_scenarios += r.displaced_scenarios
         rep.displaced_seeds.extend(r.displaced_seeds)
@@ -282,6 +291,7 @@ def merge(reports: list[VerifyReport], cell: str, method: str) -> VerifyReport:
     rep.failures.sort(key=lambda f: int(f["seed"]))
     rep.displaced_seeds.sort()
     rep.deadlock_seeds.sort()
+    rep.failed_seeds.sort()
     if rep.failures:
         first = rep.failures[0]
         rep.first_failure_seed = int(first["seed"])
@@ -327,6 +337,9 @@ def verify_random(
         rep.collision_scenarios += res.collisions > 0
         rep.invariant_violations += res.invariant_violations
         rep.failed_commands += len(res.failed)
+        if res.failed:
+            rep.failed_seeds.append(s)
+        rep.strays += res.strays
         rep.deadlock_failures += res.deadlock_failures
         if res.deadlock_failures:
             rep.deadlock_scenarios += 1

@@ -118,6 +118,8 @@ def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
         "deadlock_failures",
         "deadlock_scenarios",
         "deadlock_seeds",
+        "failed_seeds",
+        "strays",
         "returns",
         "displaced_scenarios",
         "displaced_seeds",
@@ -131,7 +133,15 @@ def test_worker_processes_give_the_totals_of_one_process(paper_cell) -> None:  #
     one = verify_random(paper_cell.config, 12, 500, method="allocation", cell=paper_cell)
     two = verify_random(paper_cell.config, 12, 500, method="allocation", jobs=2)
     a, b = one.as_json(), two.as_json()
-    for key in ("scenarios", "commands", "collisions", "invariant_violations", "stalls"):
+    for key in (
+        "scenarios",
+        "commands",
+        "collisions",
+        "invariant_violations",
+        "stalls",
+        "failed_seeds",
+        "strays",
+    ):
         assert a[key] == b[key], key
     assert a["min_clearance_mm"] == b["min_clearance_mm"]
     assert a["failure_seeds"] == b["failure_seeds"]
