@@ -22,7 +22,7 @@ import pinocchio as pin
 
 from cospace.robots.description import TOOL_FRAME, LinkSphereModel, RobotDescription
 from cospace.robots.linalg import raw_solve
-from cospace.server.core.analytic_ik import SphericalWristIk
+from cospace.server.core.analytic_ik import ClosedFormIk, closed_form_ik
 from cospace.server.core.chain import SerialChain
 
 FloatArray = npt.NDArray[np.float64]
@@ -146,10 +146,9 @@ class ArmKinematics:
         """Batched FK of the arm placed in W, or None (then the batch methods loop)."""
         self._damping = IK_DAMPING * np.eye(6)
         self._prefetched: dict[bytes, FloatArray] = {}
-        self.closed_form: SphericalWristIk | None = SphericalWristIk.from_model(
-            self.model, self.tool_frame_id
-        )
-        """Closed-form IK when the arm has a spherical wrist (HP3J, UPJ), else None (UR)."""
+        self.closed_form: ClosedFormIk | None = closed_form_ik(self.model, self.tool_frame_id)
+        """Closed-form IK when the arm has a spherical wrist (HP3J, UPJ) or UR geometry (UR3,
+        UR5), else None (damped least squares only)."""
         self._R_BW = self.X_WB[:3, :3].T.copy()
         self.tool_reach: float = _tool_reach(self.model, self.tool_frame_id)
         """Upper bound (m) of the tool frame's distance from the base origin in any
