@@ -76,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
             "invariant_violations",
             "stalls",
             "failed_commands",
+            "failed_by_code",
             "deadlock_failures",
             "deadlock_scenarios",
             "strays",

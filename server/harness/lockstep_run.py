@@ -101,6 +101,9 @@ class RunResult:
     step_asides: int
     invariant_violations: int
     failed: list[str] = field(default_factory=list)
+    failed_codes: list[str] = field(default_factory=list)
+    """The code of each of :attr:`failed` (``unreachable``, ``deadlock``, ``failed`` for a
+    controller's ...), in the same order."""
     rejected: list[str] = field(default_factory=list)
     chart: list[ChartBox] = field(default_factory=list)
     first_violation: str = ""
@@ -178,6 +181,7 @@ def run_programs(
     }
     done_ids: dict[str, set[str]] = {a: set() for a in programs}
     failed: list[str] = []
+    failed_codes: list[str] = []
     rejected: list[str] = []
     violations = 0
     first_violation = ""
@@ -240,6 +244,7 @@ def run_programs(
                     put_true[act.arm] = sim.q(act.arm).copy()
             elif isinstance(ev, Failed):
                 failed.append(f"{act.arm}:{ev.cmd_id}: {ev.reason}")
+                failed_codes.append(str(ev.code))
                 done_ids[act.arm].add(ev.cmd_id)
                 if (act.arm, ev.cmd_id) in released_app:
                     put_true[act.arm] = None
@@ -382,6 +387,7 @@ def run_programs(
         deadlock_failures=planner.stats.deadlock_failures,
         invariant_violations=violations,
         failed=failed,
+        failed_codes=failed_codes,
         rejected=rejected,
         chart=chart,
         first_violation=first_violation,

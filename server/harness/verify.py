@@ -64,6 +64,11 @@ class VerifyReport:
     """Scenarios with at least one deadlock failure."""
     deadlock_seeds: list[int] = field(default_factory=list)
     failed_seeds: list[int] = field(default_factory=list)
+    failed_by_code: dict[str, int] = field(default_factory=dict)
+    """``failed_commands`` by the failure's code: ``unreachable`` / ``out_of_workspace`` are
+    the target validation rule refusing a path (no joint solution along the modelled line),
+    ``deadlock`` a deadlock no step-aside resolved, ``failed`` a controller's (a guard stop
+    among them)."""
     """Scenarios with at least one failed command (any reason)."""
     strays: int = 0
     """Held arms the guard stopped for straying from their declared stop profile (``guarded``;
@@ -99,6 +104,7 @@ class VerifyReport:
             "deadlock_scenarios": self.deadlock_scenarios,
             "deadlock_seeds": self.deadlock_seeds[:MAX_LISTED],
             "failed_seeds": self.failed_seeds[:MAX_LISTED],
+            "failed_by_code": dict(sorted(self.failed_by_code.items())),
             "strays": self.strays,
             "returns": self.returns,
             "displaced_scenarios": self.displaced_scenarios,
@@ -280,6 +286,8 @@ def merge(reports: list[VerifyReport], cell: str, method: str) -> VerifyReport:
         rep.deadlock_scenarios += r.deadlock_scenarios
         rep.deadlock_seeds.extend(r.deadlock_seeds)
         rep.failed_seeds.extend(r.failed_seeds)
+        for code, n in r.failed_by_code.items():
+            rep.failed_by_code[code] = rep.failed_by_code.get(code, 0) + n
         rep.strays += r.strays
         rep.returns += r.returns
         rep.displaced_scenarios += r.displaced_scenarios
@@ -339,6 +347,8 @@ def verify_random(
         rep.failed_commands += len(res.failed)
         if res.failed:
             rep.failed_seeds.append(s)
+        for code in res.failed_codes:
+            rep.failed_by_code[code] = rep.failed_by_code.get(code, 0) + 1
         rep.strays += res.strays
         rep.deadlock_failures += res.deadlock_failures
         if res.deadlock_failures:

@@ -119,6 +119,7 @@ def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
         "deadlock_scenarios",
         "deadlock_seeds",
         "failed_seeds",
+        "failed_by_code",
         "strays",
         "returns",
         "displaced_scenarios",
@@ -140,8 +141,18 @@ def test_worker_processes_give_the_totals_of_one_process(paper_cell) -> None:  #
         "invariant_violations",
         "stalls",
         "failed_seeds",
+        "failed_by_code",
         "strays",
     ):
         assert a[key] == b[key], key
     assert a["min_clearance_mm"] == b["min_clearance_mm"]
     assert a["failure_seeds"] == b["failure_seeds"]
+
+
+def test_failed_commands_are_counted_by_code_with_their_seeds(paper_cell) -> None:  # type: ignore[no-untyped-def]
+    """Seed 251297 under guarded: one target refused by the validation rule (no joint solution
+    along the modelled line) — counted as ``unreachable``, apart from deadlocks and stops."""
+    rep = verify_random(paper_cell.config, 1, 251297, method="guarded", cell=paper_cell)
+    assert rep.failed_commands == 1 == sum(rep.failed_by_code.values())
+    assert rep.failed_by_code == {"unreachable": 1}
+    assert rep.failed_seeds == [251297] and rep.strays == 0
