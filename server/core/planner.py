@@ -170,6 +170,12 @@ class ArmRecord:
     standing feedback is no freeze.  Cleared by ``resume`` or the motion's end."""
     return_via_tried: tuple[int, ...] | None = None
     """Reservation versions for which a way back around a standing arm was last searched."""
+    came_by: list[tuple[FloatArray, FloatArray, bool]] = field(default_factory=list)
+    """The planner's moves of the arm (step-asides, retreats, waiting positions) since its put
+    pose, in order: start and end (rad) and whether it went on the tool line (True) or the
+    joint line; retraced backwards by a return (:func:`~.put_back.retrace_way`)."""
+    return_way: list[put_back.Via] | None = None
+    """The way back around a standing arm the return follows (:func:`~.put_back.return_leg`)."""
 
     @property
     def head(self) -> Command | None:
@@ -423,9 +429,13 @@ class Planner:
             if origin == "app" and rec.q is not None:
                 rec.put_q = rec.q.copy()  # where the application put it: its own pose
                 rec.displaced_from = None
+                put_back.forget_way(rec)
             elif origin == "return" and not put_back.displaced(rec):
                 rec.displaced_from = None
+                put_back.forget_way(rec)
                 out.append(Notify(arm, Returned(cmd.id)))
+            elif origin == "return":
+                put_back.retraced(rec)
         if origin == "app" and rec.queue and rec.queue[0][0].id == rec.inflight_for:
             rec.queue.popleft()
             self._new_head(rec)
@@ -474,6 +484,7 @@ class Planner:
             # failed leaves the arm displaced from the pose it had
             rec.put_q = None
             rec.displaced_from = None
+        put_back.forget_way(rec)  # it stands somewhere on the way: read back, not known
         rec.return_sweep = None
         rec.via_sweep = None
         rec.inflight = None
@@ -929,6 +940,7 @@ class Planner:
             assert rec.q is not None
             rec.put_q = rec.q.copy()
             rec.displaced_from = None
+            put_back.forget_way(rec)
             out.append(
                 Notify(
                     rec.name,
@@ -1054,6 +1066,8 @@ class Planner:
     ) -> None:
         if isinstance(cmd, PtpMove) and cmd.origin != "app" and sweep is not None:
             cmd = _follow(cmd, sweep)
+            if cmd.origin != "return":  # a planner move away from where it was put
+                put_back.came_by(rec, sweep)
         if sweep is not None and self.method.reserves:
             # The rule every released motion obeys: its whole sweep is reserved first, or, for
             # a guarded release, what of it is free (the controller gets a movement authority

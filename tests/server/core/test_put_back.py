@@ -269,3 +269,110 @@ def test_a_return_blocked_by_a_standing_arm_goes_around_it_toward_home(paper_cel
     rec.return_via_tried = None
     leg, blockers, _exists = put_back.return_leg(p, rec)
     assert blockers == (1,) and leg is direct
+
+
+def test_a_tool_line_step_aside_is_retraced_when_no_joint_line_leads_back(  # type: ignore[no-untyped-def]
+    paper_cell, monkeypatch
+) -> None:
+    """arm2 steps aside on its tool line; every joint line from there (the line back, the ways
+    toward home, sampled poses) is made to leave its workspace, as from a pose beside the
+    other arm's external workspace (``verify random`` guarded seed 251252).  The way it came
+    still leads back: the return retraces the step-aside on the tool line, instead of taking
+    the displaced pose for its own."""
+    from cospace.server.core.cell_model import OutOfWorkspace
+
+    p, ic = parked(paper_cell)
+    put = p.arm("arm2").put_q
+    assert put is not None
+    run_until(ic, lambda: any(isinstance(e, Displaced) for e in ic.notices("arm2")), 60.0)
+    rec = p.arm("arm2")
+    aside = rec.inflight_sweep
+    assert aside is not None and aside.model == "linear", "the step-aside goes on the tool line"
+    sweep = paper_cell.sweep
+
+    def no_joint_line(arm, q_start, X_target=None, q_target=None, **kw):  # type: ignore[no-untyped-def]
+        if arm == 1 and kw.get("joint_line") and kw.get("refine_ends"):
+            raise OutOfWorkspace("reaches into the external workspace of 'arm1' (test)")
+        return sweep(arm, q_start, X_target=X_target, q_target=q_target, **kw)
+
+    monkeypatch.setattr(paper_cell, "sweep", no_joint_line)
+    run_until(ic, lambda: "a" in ic.completed["arm1"], 60.0)
+    ic.submit("arm1", move("a2", C14))
+    models: list[str] = []
+    handle = ic._handle
+
+    def check(acts: list[Action]) -> None:
+        for a in acts:
+            if isinstance(a, Release) and ":return:" in a.command.id:
+                sw = p.arm(a.arm).inflight_sweep
+                assert sw is not None
+                models.append(sw.model)
+        handle(acts)
+
+    ic._handle = check  # type: ignore[method-assign]
+    ic.run(t_max=ic.now + 60.0)
+    assert models == ["linear"], "one return, back along the step-aside's tool line"
+    assert [e for e in ic.notices("arm2") if isinstance(e, Returned)]
+    assert float(np.max(np.abs(ic.q["arm2"] - put))) < 1e-6, "back where it was put"
+    assert not displaced(rec)
+    assert ic.invariant_failures == []
+
+
+def test_a_return_closed_toward_home_goes_through_sampled_poses(paper_cell) -> None:  # type: ignore[no-untyped-def]
+    """The line back and every way of ``home_ways`` meet what a standing arm holds, as beside
+    an arm that came to stand next to the put pose (``verify random`` guarded seeds 251347,
+    251394): the return goes through sampled joint poses whose lines are free, follows that
+    way leg by leg, and ends at the put pose."""
+    from cospace.server.core import put_back
+
+    p = Planner(paper_cell, Allocation())
+    p.feedback("arm1", q_at(paper_cell, "arm1", C11), 0.0)
+    p.feedback("arm2", q_at(paper_cell, "arm2", C21), 0.0)
+    rec = p.arm("arm1")
+    rec.put_q = q_at(paper_cell, "arm1", C12)
+    assert displaced(rec) and rec.q is not None
+    direct = put_back.return_sweep(p, rec)
+    assert direct is not None
+    closed = [direct.elements]
+    for way in put_back.home_ways(p, rec):
+        legs = put_back._legs(p, rec, way)
+        if legs is not None:
+            closed.append(np.unique(np.concatenate([leg.elements for leg in legs])))
+    # a sampled pose whose two lines miss part of every one of those ways: arm2 (standing,
+    # IDLE) is made to hold just those parts
+    hold = None
+    for v in put_back.way_samples(p, rec):
+        legs = put_back._way_legs(p, rec, [(v, False), (rec.put_q, False)])
+        if legs is None:
+            continue
+        used = np.unique(np.concatenate([leg.elements for leg in legs]))
+        parts = [np.setdiff1d(c, used) for c in closed]
+        parts = [x[p.table.owner[x] < 0] for x in parts]
+        if all(x.size for x in parts):
+            hold = np.unique(np.concatenate(parts))
+            break
+    assert hold is not None, "no sampled pose misses part of every way"
+    p.table.reserve(1, hold)
+    leg, blockers, exists = put_back.return_leg(p, rec)
+    assert exists and blockers == () and leg is not None, "no way found around arm2"
+    assert rec.return_way is not None and len(rec.return_way) in (2, 3)
+    assert np.allclose(rec.return_way[-1][0], rec.put_q)
+    assert not p.table.blockers(0, leg.elements)
+    # the way is followed leg by leg, each leg released whole, to the put pose
+    way = list(rec.return_way)
+    ends: list[np.ndarray] = []
+    acts = p._dispatch(0.0)
+    for t in range(1, 5):
+        if rec.inflight is None:
+            break
+        assert any(isinstance(a, Release) for a in acts)
+        sw = rec.inflight_sweep
+        assert sw is not None and bool(np.isin(sw.elements, p.reservation("arm1")).all())
+        ends.append(sw.q[-1].copy())
+        acts = p.motion_done("arm1", rec.inflight.id, float(t))
+    assert len(ends) == len(way) and all(
+        np.allclose(e, v) for e, (v, _tool) in zip(ends, way, strict=True)
+    )
+    assert not displaced(rec), "back at the put pose"
+    assert p.stats.returns == len(way)
+    assert [e for e in p.events_for(acts, "arm1") if isinstance(e, Returned)]
