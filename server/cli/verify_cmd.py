@@ -83,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
             "returns",
             "displaced_scenarios",
             "displaced_taken",
+            "displaced_closed",
             "min_clearance_mm",
             "first_failure_seed",
             "wall_s",
@@ -91,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {k:22} {out[k]}")
         if rep.displaced_seeds:
             print(f"  seeds ending displaced: {out['displaced_seeds']}")
+        if rep.displaced_other_seeds:
+            print(f"  of those, neither taken nor closed: {out['displaced_other_seeds']}")
         if rep.first_failure:
             print(f"  first failure: {rep.first_failure}")
             print(f"  failing seeds: {out['failure_seeds']}")

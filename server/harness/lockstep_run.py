@@ -23,6 +23,7 @@ import numpy.typing as npt
 from cospace.protocol.commands import Command, PtpMove, TaskEnd
 from cospace.protocol.planner_events import Done, Failed, Rejected, TaskDone, Waiting
 from cospace.robots.cell import CellConfig
+from cospace.server.core import put_back
 from cospace.server.core.actions import Action, Authorize, Hold, Notify, Release, Resume, Stop
 from cospace.server.core.cell_model import CellModel
 from cospace.server.core.methods.base import Method
@@ -47,6 +48,12 @@ PUT_TOLERANCE = 0.01
 """Joint distance (rad, max-norm) from the pose an arm was last put at beyond which it counts
 as not having ended there (the controller's IK tolerance and end-of-motion settling are far
 smaller; a step-aside is 25 mm or more)."""
+
+TAKEN = "its pose is taken by"
+"""In :attr:`RunResult.displaced_at_end`: another arm's final pose overlaps the arm's own."""
+CLOSED = "no way back found"
+"""In :attr:`RunResult.displaced_at_end`: the planner searched the final cell and found no free
+way back, every way held by arms standing at their own last commanded poses."""
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -129,8 +136,12 @@ class RunResult:
     displaced_at_end: list[str] = field(default_factory=list)
     """Arms that did not end at their last commanded pose (ground truth: the true pose where
     the arm's last completed application motion left it, or where its last failed one stopped,
-    or its start), with the distance (rad, max-norm) and, when another arm's final pose
-    overlaps it (the cell model's occupancy of both), "its pose is taken by" that arm."""
+    or its start), with the distance (rad, max-norm) and why: when another arm's final pose
+    overlaps it (the cell model's occupancy of both), :data:`TAKEN` that arm; else, when the
+    planner's own search of the final cell finds no free way back and every way is held by arms
+    standing at their own last commanded poses (:func:`~cospace.server.core.put_back.closed_by`),
+    :data:`CLOSED` and those arms; else, when the planner does not count the arm displaced,
+    that."""
 
 
 def run_programs(
@@ -374,7 +385,17 @@ def run_programs(
                     there, cell.occupancy(cell.arm_index(o.name), sim.q(o.name))
                 ).size
             ]
-            why = f" (its pose is taken by {', '.join(taken)})" if taken else ""
+            why = f" ({TAKEN} {', '.join(taken)})" if taken else ""
+            rec = planner.arm(arm.name)
+            closed = () if taken else put_back.closed_by(planner, rec)
+            if closed:
+                names = ", ".join(planner.arms[b].name for b in closed)
+                why = (
+                    f" ({CLOSED}: every way the planner tried meets {names}, standing at its "
+                    "own last commanded pose)"
+                )
+            elif not taken and not put_back.displaced(rec):
+                why = " (the planner does not count it displaced)"
             away.append(f"{arm.name} {d:.3f} rad from its last commanded pose{why}")
     return RunResult(
         method=method.name,

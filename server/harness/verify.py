@@ -29,7 +29,13 @@ from cospace.server.core.cell_model import CellModel
 from cospace.server.core.methods import make_method
 from cospace.server.core.paths import PathError
 from cospace.server.core.trapezoid import move_duration
-from cospace.server.harness.lockstep_run import ProgramStep, RunResult, run_programs
+from cospace.server.harness.lockstep_run import (
+    CLOSED,
+    TAKEN,
+    ProgramStep,
+    RunResult,
+    run_programs,
+)
 from cospace.server.harness.scenario_setup import SEED_Q
 from cospace.server.harness.trace import TraceWriter
 
@@ -81,6 +87,13 @@ class VerifyReport:
     displaced_taken: int = 0
     """Of ``displaced_scenarios``: those where every arm off its pose had it taken by another
     arm standing at its own last commanded pose (no way back exists)."""
+    displaced_closed: int = 0
+    """Of ``displaced_scenarios``, not counted in ``displaced_taken``: those where every arm off
+    its pose had it taken or had no free way back that the planner's own search of the final
+    cell finds, every way held by arms standing at their own last commanded poses (its pose is
+    free but hemmed in; the search is not complete, so this is its limit, not a proof)."""
+    displaced_other_seeds: list[int] = field(default_factory=list)
+    """Displaced scenarios neither taken nor closed: arms the planner did not put back."""
     min_clearance_m: float = math.inf
     first_failure_seed: int | None = None
     first_failure: str = ""
@@ -110,6 +123,8 @@ class VerifyReport:
             "displaced_scenarios": self.displaced_scenarios,
             "displaced_seeds": self.displaced_seeds[:MAX_LISTED],
             "displaced_taken": self.displaced_taken,
+            "displaced_closed": self.displaced_closed,
+            "displaced_other_seeds": self.displaced_other_seeds[:MAX_LISTED],
             "min_clearance_mm": _mm(self.min_clearance_m),
             "first_failure_seed": self.first_failure_seed,
             "first_failure": self.first_failure,
@@ -293,11 +308,14 @@ def merge(reports: list[VerifyReport], cell: str, method: str) -> VerifyReport:
         rep.displaced_scenarios += r.displaced_scenarios
         rep.displaced_seeds.extend(r.displaced_seeds)
         rep.displaced_taken += r.displaced_taken
+        rep.displaced_closed += r.displaced_closed
+        rep.displaced_other_seeds.extend(r.displaced_other_seeds)
         rep.min_clearance_m = min(rep.min_clearance_m, r.min_clearance_m)
         rep.sim_s += r.sim_s
         rep.failures.extend(r.failures)
     rep.failures.sort(key=lambda f: int(f["seed"]))
     rep.displaced_seeds.sort()
+    rep.displaced_other_seeds.sort()
     rep.deadlock_seeds.sort()
     rep.failed_seeds.sort()
     if rep.failures:
@@ -358,7 +376,12 @@ def verify_random(
         if res.displaced_at_end:
             rep.displaced_scenarios += 1
             rep.displaced_seeds.append(s)
-            rep.displaced_taken += all("is taken by" in d for d in res.displaced_at_end)
+            taken = all(TAKEN in d for d in res.displaced_at_end)
+            closed = not taken and all(TAKEN in d or CLOSED in d for d in res.displaced_at_end)
+            rep.displaced_taken += taken
+            rep.displaced_closed += closed
+            if not taken and not closed:
+                rep.displaced_other_seeds.append(s)
         stalled = not res.completed
         rep.stalls += stalled
         rep.sim_s += res.makespan

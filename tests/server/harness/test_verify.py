@@ -156,3 +156,26 @@ def test_failed_commands_are_counted_by_code_with_their_seeds(paper_cell) -> Non
     assert rep.failed_commands == 1 == sum(rep.failed_by_code.values())
     assert rep.failed_by_code == {"unreachable": 1}
     assert rep.failed_seeds == [251297] and rep.strays == 0
+
+
+@pytest.mark.parametrize("seed", [37, 251394])
+def test_arms_moved_aside_end_at_their_last_commanded_pose(paper_cell, seed: int) -> None:  # type: ignore[no-untyped-def]
+    """allocation seeds once displaced at the end.  Seed 37: arm2 steps aside on its tool line
+    and every joint line back leaves its workspace, so the planner took the displaced pose for
+    its own (1.064 rad off); the way it came now counts as a way back
+    (``put_back.retrace_way``).  Seed 251394: the line back and the ways toward home were held
+    by arm1 standing at its own last commanded pose (0.670 rad off, and a command failed in a
+    deadlock); it now goes back through sampled poses (``put_back.sampled_way``)."""
+    rep = verify_random(paper_cell.config, 1, seed, method="allocation", cell=paper_cell)
+    assert rep.displaced_scenarios == 0 and rep.returns > 0
+    assert rep.collisions == 0 and rep.invariant_violations == 0 and rep.stalls == 0
+
+
+def test_a_pose_hemmed_in_by_a_standing_arm_is_counted_apart(paper_cell) -> None:  # type: ignore[no-untyped-def]
+    """allocation seed 58: arm2 steps aside 0.156 rad and arm1 comes to stand 38 mm beside its
+    put pose (their occupancies disjoint, so it is not taken); every line into it that the
+    planner sweeps meets arm1 (25 mm elements).  Counted as ``displaced_closed``, not left
+    among the displaced scenarios nobody explains."""
+    rep = verify_random(paper_cell.config, 1, 58, method="allocation", cell=paper_cell)
+    assert rep.displaced_scenarios == 1 and rep.displaced_taken == 0
+    assert rep.displaced_closed == 1 and rep.displaced_other_seeds == []
