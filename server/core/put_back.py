@@ -168,10 +168,10 @@ def retrace_way(planner: Planner, rec: ArmRecord) -> list[Via] | None:
     assert rec.q is not None and rec.put_q is not None
     if not rec.came_by:
         return None
-    if float(np.max(np.abs(rec.came_by[-1][1] - rec.q))) > RETURN_TOLERANCE:
+    if not _near(rec.came_by[-1][1], rec.q):
         return None
     way: list[Via] = [(start, tool) for start, _end, tool in reversed(rec.came_by)]
-    if float(np.max(np.abs(way[-1][0] - rec.put_q))) > RETURN_TOLERANCE:
+    if not _near(way[-1][0], rec.put_q):
         way.append((rec.put_q, False))
     return way
 
@@ -215,7 +215,7 @@ def _ahead(rec: ArmRecord, way: list[Via]) -> list[Via]:
     stands at (all of it when it stands at none)."""
     assert rec.q is not None
     for i in range(len(way) - 1, -1, -1):
-        if float(np.max(np.abs(way[i][0] - rec.q))) <= RETURN_TOLERANCE:
+        if _near(way[i][0], rec.q):
             return way[i + 1 :]
     return way
 
@@ -327,9 +327,9 @@ def return_leg(planner: Planner, rec: ArmRecord) -> tuple[PathSweep | None, tupl
     The line back if it is free; else, when every arm holding it stands (or there is no line
     back), the first leg of the first way whose legs are all free now, in this order: the way
     remembered from an earlier search, :func:`retrace_way`, the ways of :func:`home_ways`, then
-    :func:`sampled_way`; else the line back and the
-    arms holding it.  ``exists`` is False when no way back exists at all (no line back, and no
-    way whose legs stay in the workspace even ignoring reservations).
+    :func:`sampled_way`; else the line back and the arms holding it.  ``exists`` is False
+    when no way back exists at all (no line back, and no way of the first three whose legs
+    stay in the workspace even ignoring reservations).
     """
     direct = return_sweep(planner, rec)
     table = planner.table
