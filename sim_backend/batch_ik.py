@@ -52,13 +52,39 @@ class _Body:
 
 
 class BatchChain:
-    """Site pose and Jacobian of a tree of bodies with at most one hinge each (numpy)."""
+    """Site pose and Jacobian of a tree of bodies with at most one hinge each (numpy).
+
+    Only the bodies from the root to the site's body are evaluated.  A body rotation that is
+    exactly the identity and a hinge anchor that is exactly zero are skipped rather than
+    multiplied, and products of a stack of matrices with one fixed vector are one matrix-vector
+    product over the stacked rows: each gives the same floating-point values as the plain
+    per-configuration products (multiplying by exact ones and zeros adds nothing, and each row
+    of a stacked product is the same dot product), so the result does not depend on these
+    shortcuts.
+    """
 
     def __init__(self, bodies: list[_Body], site_body: int, site_R: FloatArray, site_p: FloatArray):
         self.bodies = bodies
         self.site_body = site_body
         self.site_R = site_R
         self.site_p = site_p
+        path: list[int] = []
+        b = site_body
+        while b > 0:
+            path.append(b)
+            b = bodies[b].parent
+        self._path = path[::-1]
+        """Bodies from the root's child to the site's body, each the parent of the next."""
+        eye = np.eye(3)
+        self._R_is_eye = [bool(np.array_equal(body.R, eye)) for body in bodies]
+        self._anchor_is_zero = [not bool(np.any(body.anchor)) for body in bodies]
+        self._KK = [body.K @ body.K for body in bodies]
+        self._site_R_is_eye = bool(np.array_equal(site_R, eye))
+        self._hinges = [i for i in self._path if bodies[i].qadr >= 0]
+        """The bodies of :attr:`_path` with a hinge, in order."""
+        self._hinge_qadr = np.array([bodies[i].qadr for i in self._hinges], dtype=np.int64)
+        self._hinge_K = np.array([bodies[i].K for i in self._hinges]).reshape(-1, 3, 3)
+        self._hinge_KK = np.array([self._KK[i] for i in self._hinges]).reshape(-1, 3, 3)
 
     @classmethod
     def from_model(cls, model: mujoco.MjModel, site_id: int) -> BatchChain | None:
@@ -98,38 +124,56 @@ class BatchChain:
         """Site position (k, 3), rotation (k, 3, 3) and Jacobian (k, 6, nv) (rows 0-2 linear,
         3-5 angular, in B) at configurations ``q`` (k, nq)."""
         k = len(q)
-        R = [np.broadcast_to(np.eye(3), (k, 3, 3))]
-        p = [np.zeros((k, 3))]
-        axes: list[tuple[int, FloatArray, FloatArray]] = []  # (qadr, axis in B, anchor in B)
-        on_path = set()
-        b = self.site_body
-        while b > 0:
-            on_path.add(b)
-            b = self.bodies[b].parent
-        for i, body in enumerate(self.bodies[1:], start=1):
-            Rp, pp = R[body.parent], p[body.parent]
-            Rb = Rp @ body.R
-            pb = pp + Rp @ body.p
+        hinges = self._hinges
+        ang = q[:, self._hinge_qadr, None, None]  # (k, h, 1, 1)
+        # every hinge's rotation (k, h, 3, 3), I + sin K + (1 - cos) K^2, in one pass
+        rots = _EYE3 + np.sin(ang) * self._hinge_K + (1.0 - np.cos(ang)) * self._hinge_KK
+        # R, p: the current body's rotation (k, 3, 3) and origin (k, 3) in B; None stands for
+        # the identity / the origin (the root's), exactly.
+        R: FloatArray | None = None
+        p: FloatArray | None = None
+        axes = np.empty((k, len(hinges), 3))  # each hinge's axis in B
+        anchors = np.empty((k, len(hinges), 3))  # and its anchor, in B
+        h = 0
+        for i in self._path:
+            body = self.bodies[i]
+            off = _rotate(R, body.p, k)
+            p = off if p is None else p + off
+            if not self._R_is_eye[i]:
+                R = np.broadcast_to(body.R, (k, 3, 3)).copy() if R is None else R @ body.R
             if body.qadr >= 0:
-                ang = q[:, body.qadr, None, None]
-                rot = np.eye(3) + np.sin(ang) * body.K + (1.0 - np.cos(ang)) * (body.K @ body.K)
-                anchor = pb + Rb @ body.anchor
-                if i in on_path:
-                    axes.append((body.qadr, Rb @ body.axis, anchor))
-                Rb = Rb @ rot
-                pb = anchor - Rb @ body.anchor  # rotation about the anchor
-            R.append(Rb)
-            p.append(pb)
-        Rs = R[self.site_body] @ self.site_R
-        ps = p[self.site_body] + R[self.site_body] @ self.site_p
+                anchor_zero = self._anchor_is_zero[i]
+                anchor = p if anchor_zero else p + _rotate(R, body.anchor, k)
+                axes[:, h] = _rotate(R, body.axis, k)
+                anchors[:, h] = anchor
+                rot = rots[:, h]
+                R = rot.copy() if R is None else R @ rot
+                p = anchor if anchor_zero else anchor - _rotate(R, body.anchor, k)
+                h += 1
+        if R is None:
+            R = np.broadcast_to(_EYE3, (k, 3, 3)).copy()
+        Rs = R if self._site_R_is_eye else R @ self.site_R
+        off = _rotate(R, self.site_p, k)
+        ps = off if p is None else p + off
         J = np.zeros((k, 6, len(q[0])))
-        for qadr, axis, anchor in axes:
-            r = ps - anchor
-            J[:, 0, qadr] = axis[:, 1] * r[:, 2] - axis[:, 2] * r[:, 1]  # axis x r
-            J[:, 1, qadr] = axis[:, 2] * r[:, 0] - axis[:, 0] * r[:, 2]
-            J[:, 2, qadr] = axis[:, 0] * r[:, 1] - axis[:, 1] * r[:, 0]
-            J[:, 3:, qadr] = axis
+        r = ps[:, None, :] - anchors  # (k, h, 3)
+        cols = self._hinge_qadr
+        J[:, 0, cols] = axes[:, :, 1] * r[:, :, 2] - axes[:, :, 2] * r[:, :, 1]  # axis x r
+        J[:, 1, cols] = axes[:, :, 2] * r[:, :, 0] - axes[:, :, 0] * r[:, :, 2]
+        J[:, 2, cols] = axes[:, :, 0] * r[:, :, 1] - axes[:, :, 1] * r[:, :, 0]
+        J[:, 3:, cols] = np.swapaxes(axes, 1, 2)
         return ps, Rs, J
+
+
+_EYE3 = np.eye(3)
+
+
+def _rotate(R: FloatArray | None, v: FloatArray, k: int) -> FloatArray:
+    """``R @ v`` for a stack ``R`` (k, 3, 3) (None: the identity) and one vector ``v`` (3,):
+    (k, 3), one matrix-vector product over the stacked rows."""
+    if R is None:
+        return np.broadcast_to(v, (k, 3)).copy()
+    return (R.reshape(3 * k, 3) @ v).reshape(k, 3)
 
 
 def rotation_errors(R_target: FloatArray, R: FloatArray) -> FloatArray | None:
@@ -158,15 +202,17 @@ def newton_batch(
     accept: tuple[float, float],
     refine: tuple[float, float],
     max_iterations: int,
-) -> FloatArray | None:
+) -> tuple[FloatArray, FloatArray] | None:
     """Damped least squares on every pose (``P`` (k, 3), ``R`` (k, 3, 3), B) at once from
     ``q`` (k, nq), as the controller's IK iterates one pose: a start within the ``accept``
     tolerances (m, rad) is kept, else it iterates to the ``refine`` tolerances.  Returns the
-    solutions, or None if any pose misses them within ``max_iterations``."""
+    solutions and the site Jacobian (k, 6, nv) at each (:meth:`BatchChain.site`'s, from the
+    iteration that accepted it), or None if any pose misses them within ``max_iterations``."""
     lam2 = damping * damping
     eye = np.eye(6)
     active = np.arange(len(q))
     q = q.copy()
+    J_out = np.empty((len(q), 6, q.shape[1]))
     tol_p, tol_r = accept
     for _ in range(max_iterations + 1):
         p, Rq, J = chain.site(q[active])
@@ -178,8 +224,9 @@ def newton_batch(
             np.einsum("ij,ij->i", er, er) < tol_r * tol_r
         )
         tol_p, tol_r = min(tol_p, refine[0]), min(tol_r, refine[1])
+        J_out[active[done]] = J[done]
         if done.all():
-            return q
+            return q, J_out
         keep = ~done
         active, J = active[keep], J[keep]
         e = np.concatenate([ep[keep], er[keep]], axis=1)

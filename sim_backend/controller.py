@@ -430,7 +430,9 @@ class EmulatedController:
             q1, q2, q3 = r.q, q1, q2
         solved = np.array([0, *(i + 1 for i in coarse)])
         guess = interpolate_between(Q, solved)
-        rest = np.setdiff1d(np.arange(1, n + 1), solved)
+        unsolved = np.ones(n + 1, dtype=bool)
+        unsolved[solved] = False
+        rest = np.flatnonzero(unsolved)  # the other samples' rows, sorted
         got = newton_batch(
             chain,
             P[rest - 1],
@@ -446,15 +448,20 @@ class EmulatedController:
         )
         if got is None:
             return None
-        Q[rest] = got
+        Q[rest], J_rest = got
         if float(np.abs(np.diff(Q, axis=0)).max()) > MAX_BATCH_JUMP:
             return None
         # Near a singularity many joint paths track the line within the tolerances and the
         # batch need not pick the one the sample-by-sample solve would: leave those lines to it
         # (seen on four_arms, verify seed 6: |det J| 1.4e-3, the batch's joints bending 60x
-        # more sharply than the sequential solve's).
-        _, _, J = chain.site(Q[1:])
-        if float(np.abs(np.linalg.det(J)).min()) < MIN_BATCH_DET:
+        # more sharply than the sequential solve's).  The batch's samples come with their
+        # Jacobian; the ones solved one by one get theirs here.
+        _, _, J_solved = chain.site(Q[solved[1:]])
+        det_min = min(
+            float(np.abs(np.linalg.det(J_rest)).min()),
+            float(np.abs(np.linalg.det(J_solved)).min()),
+        )
+        if det_min < MIN_BATCH_DET:
             return None
         if n > 2 and float(np.abs(np.diff(Q, 2, axis=0)).max()) > MAX_BATCH_BEND:
             return None

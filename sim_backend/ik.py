@@ -88,6 +88,11 @@ class ArmKinematics:
         self._jacr = np.zeros((3, self.model.nv))
         self._J = np.zeros((6, self.model.nv))
         self._eye6 = np.eye(6)
+        # views into the MjData buffers (fixed for the data's life): no attribute look-up
+        # and array wrapper per IK iteration
+        self._qpos: FloatArray = self.data.qpos
+        self._site_xpos: FloatArray = self.data.site_xpos[self.site_id]
+        self._site_xmat: FloatArray = self.data.site_xmat[self.site_id].reshape(3, 3)
 
     def _set(self, q: FloatArray) -> None:
         self.data.qpos[:] = q
@@ -152,16 +157,21 @@ class ArmKinematics:
         """:meth:`solve` for a target position ``p_target`` (3,) and rotation ``R_target``
         (3, 3), in B."""
         m, d, sid = self.model, self.data, self.site_id
-        q = np.minimum(np.maximum(np.asarray(q_seed, dtype=np.float64), self.q_min), self.q_max)
+        qpos, xpos, xmat = self._qpos, self._site_xpos, self._site_xmat
+        J = self._J
+        jacp, jacr = J[:3], J[3:]  # contiguous row blocks: MuJoCo writes J in place
+        q_min, q_max = self.q_min, self.q_max
+        q = np.minimum(np.maximum(np.asarray(q_seed, dtype=np.float64), q_min), q_max)
         lam2 = damping * damping
+        damp = lam2 * self._eye6
         e = np.empty(6)
         ep = eo = math.inf
         it = 0
         for it in range(max_iterations + 1):
-            d.qpos[:] = q
+            qpos[:] = q
             mujoco.mj_kinematics(m, d)
-            e[:3] = p_target - d.site_xpos[sid]
-            e[3:] = _rotation_error(R_target, d.site_xmat[sid].reshape(3, 3))
+            e[:3] = p_target - xpos
+            e[3:] = _rotation_error(R_target, xmat)
             ep = math.sqrt(float(e[:3] @ e[:3]))
             eo = math.sqrt(float(e[3:] @ e[3:]))
             if ep < position_tolerance and eo < orientation_tolerance:
@@ -174,15 +184,12 @@ class ArmKinematics:
             if it == max_iterations:
                 break
             mujoco.mj_comPos(m, d)
-            mujoco.mj_jacSite(m, d, self._jacp, self._jacr, sid)
-            J = self._J
-            J[:3] = self._jacp
-            J[3:] = self._jacr
-            dq = J.T @ _solve(J @ J.T + lam2 * self._eye6, e)  # damped: never singular
-            step = float(np.max(np.abs(dq)))
+            mujoco.mj_jacSite(m, d, jacp, jacr, sid)
+            dq = J.T @ _solve(J @ J.T + damp, e)  # damped: never singular
+            step = float(np.abs(dq).max())
             if step > MAX_STEP:
                 dq *= MAX_STEP / step
-            q = np.minimum(np.maximum(q + dq, self.q_min), self.q_max)
+            q = np.minimum(np.maximum(q + dq, q_min), q_max)
         return IkResult(q, False, ep, eo, it)
 
 
