@@ -34,12 +34,16 @@ import numpy.typing as npt
 from cospace.protocol.commands import ControllerCommand
 from cospace.robots.cell import CellConfig
 from cospace.sim_backend.controller import MOTION_QUEUE_LIMIT, EmulatedController, PathDeviation
-from cospace.sim_backend.scene import DEFAULT_DISTMAX, CellScene
+from cospace.sim_backend.scene import DEFAULT_DISTMAX, CellScene, Contact
 from cospace.sim_backend.sim_events import CollisionEvent, Feedback, SimEvent
 
 FloatArray = npt.NDArray[np.float64]
 
 _EPS = 1e-9
+
+
+def _time_seq(e: tuple[float, int, SimEvent]) -> tuple[float, int]:
+    return e[0], e[1]
 
 
 @dataclass(frozen=True)
@@ -237,7 +241,8 @@ class LockstepSim:
         while self._link and self._link[0][0] <= until + _EPS:
             t_del, seq, fb = heapq.heappop(self._link)
             out.append((t_del, seq, fb))
-        out.sort(key=lambda e: (e[0], e[1]))
+        if len(out) > 1:
+            out.sort(key=_time_seq)
         self._until = max(self._until, until)
         self.stats.wall_time_s += time.perf_counter() - wall0
         return [e for _, _, e in out]
@@ -283,6 +288,23 @@ class LockstepSim:
     def _ground_truth(self, t: float, out: list[tuple[float, int, SimEvent]]) -> None:
         stats = self.stats
         contacts, distances = self.scene.ground_truth()
+        if contacts or self._in_contact:
+            self._contacts(t, contacts, out)
+        self.clearance_now = distances
+        for pair, d in distances.items():
+            if d < stats.pair_min_clearance_m.get(pair, math.inf):
+                stats.pair_min_clearance_m[pair] = d
+            if d < stats.min_clearance_m:
+                stats.min_clearance_m = d
+                stats.min_clearance_t = t
+                stats.min_clearance_pair = pair
+
+    def _contacts(
+        self, t: float, contacts: list[Contact], out: list[tuple[float, int, SimEvent]]
+    ) -> None:
+        """Collision episodes: the pairs touching now (``contacts``) against those of the
+        previous instant."""
+        stats = self.stats
         touching: dict[tuple[str, str], tuple[float, str, str]] = {}
         for c in contacts:
             pair = (c.arm_a, c.arm_b)
@@ -297,14 +319,6 @@ class LockstepSim:
         self._in_contact = set(touching)
         if touching:
             stats.collision_steps += 1
-        self.clearance_now = distances
-        for pair, d in distances.items():
-            if d < stats.pair_min_clearance_m.get(pair, math.inf):
-                stats.pair_min_clearance_m[pair] = d
-            if d < stats.min_clearance_m:
-                stats.min_clearance_m = d
-                stats.min_clearance_t = t
-                stats.min_clearance_pair = pair
 
     def _measure(self, arm: str, q: FloatArray, t: float) -> None:
         faults = self.faults

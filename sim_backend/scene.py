@@ -131,6 +131,11 @@ class CellScene:
             self._qslice[arm] = slice(first, first + n) if contiguous else None
         self._geom_arm = geom_arm
         self._geom_name = tuple(str(m.geom(g).name).split("/", 1)[-1] for g in range(m.ngeom))
+        self._qpos: FloatArray = self.data.qpos  # a view of the data's buffer, fixed
+        self._only_pair = (
+            (self.arm_names[0], self.arm_names[1]) if len(self.arm_names) == 2 else None
+        )
+        """The one pair of arms of a two-arm cell (None otherwise)."""
         self._dirty = True
 
     def nq(self, arm: str) -> int:
@@ -140,13 +145,14 @@ class CellScene:
     def set_q(self, arm: str, q: FloatArray) -> None:
         """Put ``arm`` at configuration ``q`` (rad, shape (nq,))."""
         adr = self._qadr[arm]
-        if np.shape(q) != adr.shape:
-            raise ValueError(f"q for {arm!r} must have shape {adr.shape}, got {np.shape(q)}")
+        shape = q.shape if isinstance(q, np.ndarray) else np.shape(q)
+        if shape != adr.shape:
+            raise ValueError(f"q for {arm!r} must have shape {adr.shape}, got {shape}")
         sl = self._qslice[arm]
         if sl is not None:
-            self.data.qpos[sl] = q
+            self._qpos[sl] = q
         else:
-            self.data.qpos[adr] = q
+            self._qpos[adr] = q
         self._dirty = True
 
     def q(self, arm: str) -> FloatArray:
@@ -170,15 +176,18 @@ class CellScene:
     def ground_truth(self) -> tuple[list[Contact], dict[tuple[str, str], float]]:
         """:meth:`collisions` and :meth:`pair_distances` from one read of the contacts (the
         geom pairs are read only when needed: a contact, or more than two arms)."""
-        self._update()
+        if self._dirty:
+            mujoco.mj_kinematics(self.model, self.data)
+            mujoco.mj_collision(self.model, self.data)
+            self._dirty = False
         n = int(self.data.ncon)
         if n == 0:
             return [], {}
         c = self.data.contact
         dist = c.dist[:n]
         d_min = float(dist.min())
-        if d_min >= 0.0 and len(self.arm_names) == 2:
-            return [], {(self.arm_names[0], self.arm_names[1]): d_min}
+        if d_min >= 0.0 and self._only_pair is not None:
+            return [], {self._only_pair: d_min}
         dist = np.array(dist, dtype=np.float64)
         geom = np.array(c.geom[:n], dtype=np.int64)
         contacts = self._collisions(dist, geom) if d_min < 0.0 else []

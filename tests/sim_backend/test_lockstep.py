@@ -13,9 +13,11 @@ from cospace.clients.scenarios.table3 import table3_program
 from cospace.protocol.commands import Dwell, PtpMove
 from cospace.robots.cell import CellConfig
 from cospace.robots.frames import tool_pose_mm_deg
+from cospace.sim_backend.controller import EmulatedController
 from cospace.sim_backend.lockstep import FeedbackFaults, LockstepSim
 from cospace.sim_backend.sim_events import (
     CollisionEvent,
+    ControllerEvent,
     Done,
     Failed,
     Feedback,
@@ -52,6 +54,46 @@ def test_arms_commanded_into_each_other_collide(
     assert 0.3 < first.t < 4.2 and first.depth > 0.0
     assert sim.stats.min_clearance_m < 0.0
     assert sim.stats.collision_steps > 0
+
+
+ARM1_INTO_ARM2 = np.array([1.57, 0.2, 0.0, 0.0, 0.0, 0.0])
+"""arm1 of the paper cell turned towards arm2 and leaning over (rad): its links overlap arm2
+standing at home (all zero), ~70 mm deep."""
+
+
+def one_step_away(
+    monkeypatch: pytest.MonkeyPatch, ctrl: EmulatedController, k0: int, q_away: FloatArray
+) -> None:
+    """Make ``ctrl``'s arm stand at ``q_away`` (rad) at sampling instant ``k0`` only: it jumps
+    there and back within one 10 ms step, between two feedback reports."""
+    step = ctrl.step
+
+    def stepped(k: int) -> list[ControllerEvent]:
+        events = step(k)
+        if k == k0:
+            ctrl.q = np.array(q_away, dtype=np.float64)
+        elif k == k0 + 1:
+            ctrl.q = np.zeros(len(q_away))
+        return events
+
+    monkeypatch.setattr(ctrl, "step", stepped)
+
+
+@pytest.mark.parametrize("k0", [101, 102, 103])
+def test_a_collision_lasting_one_sampling_step_is_caught(
+    paper_cell: CellConfig, monkeypatch: pytest.MonkeyPatch, k0: int
+) -> None:
+    """Ground truth looks at every sampling instant: an overlap lasting one 10 ms step, at any
+    phase of the 50 ms feedback period, is one collision episode of one step, at that instant."""
+    sim = LockstepSim(paper_cell)  # both arms at home, apart
+    one_step_away(monkeypatch, sim.controllers["arm1"], k0, ARM1_INTO_ARM2)
+    events = sim.advance(2.0)
+    hits = of_type(events, CollisionEvent)
+    assert sim.stats.collisions == 1 and sim.stats.collision_steps == 1
+    assert len(hits) == 1 and hits[0].t == pytest.approx(k0 * sim.dt)
+    assert sim.stats.min_clearance_t == pytest.approx(k0 * sim.dt)
+    assert sim.stats.min_clearance_m < -0.05 and sim.stats.max_penetration_m > 0.05
+    assert sim.clearance_now[("arm1", "arm2")] > 0.0  # back apart
 
 
 def test_arms_far_apart_do_not_collide(
