@@ -165,15 +165,22 @@ class ArmKinematics:
         lam2 = damping * damping
         damp = lam2 * self._eye6
         e = np.empty(6)
+        e_p, e_r = e[:3], e[3:]
         ep = eo = math.inf
         it = 0
         for it in range(max_iterations + 1):
             qpos[:] = q
             mujoco.mj_kinematics(m, d)
-            e[:3] = p_target - xpos
-            e[3:] = _rotation_error(R_target, xmat)
-            ep = math.sqrt(float(e[:3] @ e[:3]))
-            eo = math.sqrt(float(e[3:] @ e[3:]))
+            np.subtract(p_target, xpos, out=e_p)
+            # the orientation error, as _rotation_error computes it, on Python floats
+            M = R_target @ xmat.T
+            m00, m01, m02, m10, m11, m12, m20, m21, m22 = M.ravel().tolist()
+            if m00 + m11 + m22 > 2.998:
+                e_r[:] = (0.5 * (m21 - m12), 0.5 * (m02 - m20), 0.5 * (m10 - m01))
+            else:
+                e_r[:] = rotation_log(M)
+            ep = math.sqrt(float(e_p @ e_p))
+            eo = math.sqrt(float(e_r @ e_r))
             if ep < position_tolerance and eo < orientation_tolerance:
                 return IkResult(q, True, ep, eo, it)
             if it == 0:
@@ -186,7 +193,7 @@ class ArmKinematics:
             mujoco.mj_comPos(m, d)
             mujoco.mj_jacSite(m, d, jacp, jacr, sid)
             dq = J.T @ _solve(J @ J.T + damp, e)  # damped: never singular
-            step = float(np.abs(dq).max())
+            step = max(map(abs, dq.tolist()))
             if step > MAX_STEP:
                 dq *= MAX_STEP / step
             q = np.minimum(np.maximum(q + dq, q_min), q_max)
