@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Protocol
 
 import numpy as np
@@ -28,6 +29,7 @@ from cospace.server.core.cell_model import CellModel
 from cospace.server.core.methods.base import Method
 from cospace.server.core.methods.guarded import Guarded
 from cospace.server.core.planner import Planner
+from cospace.server.core.probe import OccupancyProbe
 from cospace.sim_backend import sim_events
 from cospace.sim_backend.controller import PathDeviation
 from cospace.sim_backend.lockstep import FeedbackFaults, LockstepSim
@@ -160,6 +162,7 @@ def run_programs(
         config, q_start, feedback_delay_s=feedback_delay_s, faults=faults, deviations=deviations
     )
     realtime = sim if isinstance(sim, RealtimeSim) else None
+    guard_truth = _GuardTruth(cell)
     dt = config.timing.sampling_period_s
     start_times = start_times or {}
     pending: dict[str, list[ProgramStep]] = {a: list(p) for a, p in programs.items()}
@@ -281,7 +284,7 @@ def run_programs(
         nonlocal violations, first_violation
         problems = planner.check_invariants({a.name: sim.q(a.name) for a in config.arms})
         if realtime is not None:
-            problems += _guard_truth(realtime, cell, planner, now)
+            problems += guard_truth(realtime, planner, now)
         if problems:
             violations += 1
             if not first_violation:
@@ -443,29 +446,58 @@ def _left_waiting(
     return out
 
 
-def _guard_truth(sim: RealtimeSim, cell: CellModel, planner: Planner, now: float) -> list[str]:
+class _GuardTruth:
     """The guarded basis checked against the emulator's own trajectory and true stop data:
     no arm is past its movement authority, and the path each arm under a partial authority
     would still cover if a hold were issued now with the true latency (or the hold under way)
     lies in its reservation.  (An arm released whole holds its whole remaining sweep, which the
-    reservation invariants already check.)"""
-    out: list[str] = []
-    for name, ctrl in sim.arm_controllers.items():
-        over = ctrl.authority_overrun()
-        if over > OVERRUN_TOLERANCE:
-            out.append(f"{name} {over * 1000:.2f} mm past its movement authority")
-        if not planner.method.holds(planner.arm(name), now):
-            continue
-        region = ctrl.stop_region()
-        if len(region) <= 1:
-            continue
-        arm = cell.arm_index(name)
-        picks = list(range(0, len(region), STOP_REGION_STRIDE))
-        if picks[-1] != len(region) - 1:
-            picks.append(len(region) - 1)
-        for i in picks:
-            occ = cell.occupancy(arm, region[i])
-            if not planner.table.contains(arm, occ):
-                out.append(f"{name}'s true stop region leaves its reservation")
-                break
-    return out
+    reservation invariants already check.)
+
+    The stop region is checked at every :data:`STOP_REGION_STRIDE`-th sample and its last one,
+    at every step.  Each of those picks has an anchored proof of its own
+    (:class:`~cospace.server.core.probe.OccupancyProbe`): from one step to the next a pick
+    moves about as far as the arm did, so its grown anchor occupancy, once inside the
+    reservation, proves the pick's occupancy inside without computing it; otherwise (no
+    anchor within reach, or the grown set leaves the reservation) the pick's exact occupancy is
+    computed and tested, as it always was.  The answers are those of the exact test."""
+
+    def __init__(self, cell: CellModel) -> None:
+        self.cell = cell
+        self._probes: list[OccupancyProbe] = []
+        """One probe per strided pick of a stop region, from its start."""
+        self._last = OccupancyProbe(cell)
+        """The probe of a stop region's last sample (where the arm would come to rest)."""
+
+    def _probe(self, slot: int) -> OccupancyProbe:
+        while len(self._probes) <= slot:
+            self._probes.append(OccupancyProbe(self.cell))
+        return self._probes[slot]
+
+    def __call__(self, sim: RealtimeSim, planner: Planner, now: float) -> list[str]:
+        """The violations at ``now`` (s), empty when none."""
+        cell = self.cell
+        out: list[str] = []
+        for name, ctrl in sim.arm_controllers.items():
+            over = ctrl.authority_overrun()
+            if over > OVERRUN_TOLERANCE:
+                out.append(f"{name} {over * 1000:.2f} mm past its movement authority")
+            if not planner.method.holds(planner.arm(name), now):
+                continue
+            region = ctrl.stop_region()
+            if len(region) <= 1:
+                continue
+            arm = cell.arm_index(name)
+            held = partial(planner.table.contains, arm)
+            last = len(region) - 1
+            for i in range(0, len(region), STOP_REGION_STRIDE):
+                probe = self._probe(i // STOP_REGION_STRIDE) if i < last else self._last
+                occ = probe.occupancy_unless(arm, region[i], held)
+                if occ is not None and not held(occ):
+                    out.append(f"{name}'s true stop region leaves its reservation")
+                    break
+            else:
+                if last % STOP_REGION_STRIDE:
+                    occ = self._last.occupancy_unless(arm, region[last], held)
+                    if occ is not None and not held(occ):
+                        out.append(f"{name}'s true stop region leaves its reservation")
+        return out
