@@ -91,7 +91,7 @@ class BrakeProfile:
             return v  # declared to stop at once
         if p <= 0.0 or not math.isfinite(p):
             return 0.0
-        return v * (1.0 - max(0.0, 1.0 - dt / T) ** p)
+        return v * (1.0 - float(max(0.0, 1.0 - dt / T) ** p))
 
 
 @dataclass(frozen=True)
