@@ -77,6 +77,22 @@ class Stencil:
     offsets: IntArray
     distance_matrix: FloatArray = field(repr=False)
     span: int
+    _local: dict[tuple[int, int], IntArray] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
+    """:meth:`local_offsets` per box shape (at most 64 kept)."""
+
+    def local_offsets(self, ey: int, ez: int) -> IntArray:
+        """The offsets as flat index steps (k,) in a box of ``ey`` × ``ez`` voxels per x and y
+        layer (``offsets @ (ey·ez, ez, 1)``), kept per shape: every occupancy needs them."""
+        got = self._local.get((ey, ez))
+        if got is None:
+            got = self.offsets @ np.array([ey * ez, ez, 1], dtype=np.int64)
+            got.setflags(write=False)
+            if len(self._local) >= 64:
+                self._local.clear()
+            self._local[(ey, ez)] = got
+        return got
 
 
 @dataclass(frozen=True)
@@ -218,7 +234,7 @@ class VoxelGrid:
         if layers is not None:
             lay = layers if keep is None else layers[keep]
             lb += lay * (layer_size or box.count)
-        local = lb[:, None] + (st.offsets @ ls)[None, :]
+        local = lb[:, None] + st.local_offsets(box.ext[1], box.ext[2])[None, :]
         return keep, local, dist2, box
 
     def _to_flat(self, local: IntArray, box: _Box) -> tuple[IntArray, BoolArray | None]:

@@ -220,6 +220,8 @@ class Planner:
         """Occupancy proofs for the configurations :meth:`check_invariants` is given."""
         self._checked: dict[int, tuple[bytes, int]] = {}
         """Per arm, the (configuration, reservation version) last found inside."""
+        self._tracks: dict[int, _Track] = {}
+        """Per arm, the data of locating its reports on its running motion's sweep."""
         method.attach(self)
 
     # ================================================================ public API
@@ -268,7 +270,7 @@ class Planner:
         rec = self._by_name[arm]
         qa = np.asarray(q, dtype=np.float64)
         out: list[Action] = []
-        if qa.shape != (self.cell.arms[rec.index].kin.nq,) or not np.all(np.isfinite(qa)):
+        if qa.shape != (self.cell.arms[rec.index].kin.nq,) or not np.isfinite(qa).all():
             return out  # malformed report: ignored, never used to free anything
         if seq is not None:
             if rec.done_seq is not None and seq <= rec.done_seq:
@@ -786,7 +788,10 @@ class Planner:
         out: list[Action] = []
         sweep = rec.inflight_sweep
         assert sweep is not None
-        seg, dist = _locate(sweep.q, q, rec.progress)
+        track = self._tracks.get(rec.index)
+        if track is None or track.sweep is not sweep:
+            track = self._tracks[rec.index] = _Track(sweep)
+        seg, dist = track.locate(q, rec.progress)
         arm = rec.index
         # exact occupancy: at feedback rate the arm moves too far between reports for the
         # anchored proofs of check_invariants to pay (measured: bench scale, feedback p50)
@@ -801,7 +806,7 @@ class Planner:
         if seg > rec.progress:
             rec.progress = seg
         if occ is not None:
-            self.table.keep_only(arm, np.concatenate((sweep.elements_from(rec.progress), occ)))
+            self.table.keep_only(arm, track.elements_from(rec.progress), occ)
         return out
 
     def _check_standing(self, rec: ArmRecord, q: FloatArray) -> list[Action]:
@@ -1144,7 +1149,8 @@ def _follow(cmd: PtpMove, sweep: PathSweep) -> PtpMove:
 
 def _same_q(a: FloatArray, b: FloatArray) -> bool:
     """True when two reports agree within :data:`FROZEN_EPS_RAD` (max-norm, rad)."""
-    return float(np.max(np.abs(a - b))) <= FROZEN_EPS_RAD
+    d = np.subtract(a, b)
+    return float(np.abs(d, out=d).max()) <= FROZEN_EPS_RAD
 
 
 _EYE3 = np.eye(3)
@@ -1162,7 +1168,8 @@ def _locate(samples: FloatArray, q: FloatArray, start: int) -> tuple[int, float]
     """Segment of the polyline ``samples`` (k, nq) nearest to ``q``, at or after ``start``.
 
     Returns ``(segment, distance)``; the distance is the max-norm (rad) from ``q`` to the
-    nearest point of that segment.  A one-sample polyline is a point (segment 0).
+    nearest point of that segment.  A one-sample polyline is a point (segment 0).  The
+    reference for :meth:`_Track.locate`, which gives the same results from per-sweep data.
     """
     if len(samples) == 1:
         return 0, float(np.max(np.abs(q - samples[0])))
@@ -1174,3 +1181,57 @@ def _locate(samples: FloatArray, q: FloatArray, start: int) -> tuple[int, float]
     d = np.abs(p - q).max(axis=1)
     j = int(d.argmin())
     return start + j, float(d[j])
+
+
+class _Track:
+    """What locating reports on one running motion's sweep needs, computed once per sweep
+    (:meth:`Planner._progress` runs on every report of a moving arm): the segments' joint
+    steps (rad) and their squared lengths (rad²), and the elements the motion still needs
+    from the segment the arm was last located in.  Same results as :func:`_locate` and
+    :meth:`PathSweep.elements_from` (tested: ``tests/server/core/test_progress_track.py``)."""
+
+    __slots__ = ("_ab", "_den", "_from", "_from_segment", "_seen", "sweep")
+
+    def __init__(self, sweep: PathSweep) -> None:
+        self.sweep = sweep
+        q = sweep.q
+        self._ab: FloatArray = q[1:] - q[:-1]
+        self._den: FloatArray = np.maximum(np.einsum("ij,ij->i", self._ab, self._ab), 1e-18)
+        self._from_segment = -1
+        self._from: IntArray = intsets.EMPTY
+        self._seen: tuple[bytes, int, tuple[int, float]] | None = None
+        """(configuration, start, result) of the last :meth:`locate`: a held or standing arm
+        reports the same configuration again and again."""
+
+    def locate(self, q: FloatArray, start: int) -> tuple[int, float]:
+        """:func:`_locate` of ``q`` (rad) on the sweep's samples from segment ``start``."""
+        key = q.tobytes()
+        seen = self._seen
+        if seen is not None and seen[1] == start and seen[0] == key:
+            return seen[2]
+        samples = self.sweep.q
+        if len(samples) == 1:
+            return 0, float(np.max(np.abs(q - samples[0])))
+        a = samples[start:-1]
+        ab = self._ab[start:]
+        t = np.einsum("ij,ij->i", q - a, ab)
+        t /= self._den[start:]
+        np.maximum(t, 0.0, out=t)
+        np.minimum(t, 1.0, out=t)
+        p = ab * t[:, None]
+        p += a
+        p -= q
+        d = np.abs(p, out=p).max(axis=1)
+        j = int(d.argmin())
+        got = (start + j, float(d[j]))
+        self._seen = (key, start, got)
+        return got
+
+    def elements_from(self, segment: int) -> IntArray:
+        """:meth:`PathSweep.elements_from` ``(segment)`` (sorted flat indices), kept until the
+        segment changes (read-only)."""
+        if segment != self._from_segment:
+            self._from = self.sweep.elements_from(segment)
+            self._from.setflags(write=False)
+            self._from_segment = segment
+        return self._from
