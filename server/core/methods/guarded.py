@@ -56,6 +56,7 @@ from cospace.server.core.paths import PathSweep
 from cospace.server.core.reservations import FREE
 
 if TYPE_CHECKING:
+    from cospace.server.core.kinematics import ArmKinematics
     from cospace.server.core.planner import ArmRecord, Planner
 
 IntArray = npt.NDArray[np.int64]
@@ -79,6 +80,15 @@ resumed arm starts from rest and covers far less than the full-speed envelope th
 assumes before the next report (measured on the eight ``bench apps`` scenarios with the guard
 measuring from the end of the reported segment: mean Q 0.675 at 0.1 s, 0.703 at 0 s; 0.5 s
 slower on each case run; holds per motion are counted, so chatter is visible)."""
+
+
+def _limit_of(mine: npt.NDArray[np.bool_], sweep: PathSweep) -> int:
+    """The last sample of ``sweep`` an arm holding the elements ``mine`` (a mask over
+    ``sweep.elements``) may reach: the first segment needing one it does not hold (all held:
+    the end)."""
+    if mine.all():
+        return sweep.segments
+    return int(sweep.first_segment[~mine].min())
 
 
 @dataclass
@@ -113,6 +123,36 @@ class _Authority:
     @property
     def complete(self) -> bool:
         return self.limit >= self.sweep.segments
+
+
+class _Line:
+    """The straight line of a motion that :meth:`Guarded._reached` projects reports on: the
+    tool line (m, W) of a ``linear`` sweep, the joint line (rad) of a ``joint`` one, from its
+    first to its last sample; the projection of the last configuration asked about is kept
+    (a held arm reports the same one again and again)."""
+
+    __slots__ = ("_seen", "d", "den", "joint", "origin", "sweep")
+
+    def __init__(self, sweep: PathSweep) -> None:
+        self.sweep = sweep
+        self.joint = sweep.model == "joint"
+        ends = sweep.q if self.joint else sweep.tool_xyz
+        self.origin: npt.NDArray[np.float64] = ends[0]
+        self.d: npt.NDArray[np.float64] = ends[-1] - ends[0]
+        self.den = float(np.dot(self.d, self.d))
+        """Squared length of the line (m² or rad²)."""
+        self._seen: tuple[bytes, float] | None = None
+
+    def fraction(self, q: npt.NDArray[np.float64], kin: ArmKinematics) -> float:
+        """Where configuration ``q`` (rad) projects on the line, as a fraction of it (0 at
+        the first sample, 1 at the last; ``den`` must be positive)."""
+        key = q.tobytes()
+        if self._seen is not None and self._seen[0] == key:
+            return self._seen[1]
+        x = q - self.origin if self.joint else kin.fk(q)[:3, 3] - self.origin
+        u = float(np.dot(x, self.d)) / self.den
+        self._seen = (key, u)
+        return u
 
 
 GAP_WINDOW_S = 10.0
@@ -152,6 +192,8 @@ class _Cadence:
         """The time (s) within which the guard is counted on to run again."""
         while self._gaps and self._gaps[0][0] < now - GAP_WINDOW_S:
             self._gaps.popleft()
+        if not self._gaps:
+            return self.nominal
         return max([self.nominal, *(g for _t, g in self._gaps)])
 
 
@@ -190,6 +232,12 @@ class Guarded(Timed):
         self._auth: dict[int, _Authority] = {}
         self.guard_stats = GuardStats()
         self._cadence = _Cadence(0.0)
+        self._full_stops: dict[int, tuple[StopData, float]] = {}
+        self._lines: dict[int, _Line] = {}
+        self._owners_seen: dict[int, tuple[_Authority, int, bool]] = {}
+        """Per arm, (authority, ``table.generation``, draining) when :meth:`on_update` last
+        looked at the owners of its sweep."""
+        """Per arm, the line of its guarded motion that :meth:`_reached` projects reports on."""
 
     def attach(self, planner: Planner) -> None:
         """Refuses a cell whose arms do not all declare their stopping data."""
@@ -235,7 +283,15 @@ class Guarded(Timed):
         latency, then the stop distance from full speed."""
         stop = self._stop(arm)
         v = self._speed_bound(arm, sweep)
-        return v * (age + self._cadence.bound(now) + stop.hold_latency_s) + stop.distance(1.0)
+        return v * (age + self._cadence.bound(now) + stop.hold_latency_s) + self._full_stop(stop)
+
+    def _full_stop(self, stop: StopData) -> float:
+        """``stop.distance(1.0)``, the stop distance from full speed (m or rad), computed once
+        per (frozen) declaration: the guard needs it on every report and tick."""
+        got = self._full_stops.get(id(stop))
+        if got is None or got[0] is not stop:
+            got = self._full_stops[id(stop)] = (stop, stop.distance(1.0))
+        return got[1]
 
     # ----------------------------------------------------------------- deciding
     def decide(
@@ -294,10 +350,7 @@ class Guarded(Timed):
     def _limit(self, arm: int, sweep: PathSweep) -> int:
         """The last sample ``arm`` may reach: the first segment needing an element it does not
         hold (all of them held: the end)."""
-        mine = self.planner.table.owner[sweep.elements] == arm
-        if bool(np.all(mine)):
-            return sweep.segments
-        return int(sweep.first_segment[~mine].min())
+        return _limit_of(self.planner.table.owner[sweep.elements] == arm, sweep)
 
     def _authorize(self, rec: ArmRecord, auth: _Authority, now: float, out: list[Action]) -> None:
         # The controller may have latched an expiry hold when this renewal is late by the
@@ -356,12 +409,22 @@ class Guarded(Timed):
                 self._auth.pop(arm, None)
                 continue
             sw = auth.sweep
-            if not auth.complete:
+            seen = self._owners_seen.get(arm)
+            if not auth.complete and (
+                seen is None
+                or seen[0] is not auth
+                or seen[1] != p.table.generation
+                or seen[2] != p.draining
+            ):
+                # one look at the owners serves both the takeover and the limit; with no owner
+                # changed since the last look (nor draining), neither can have changed
                 owner = p.table.owner[sw.elements]
-                free = sw.elements[owner == FREE]
-                if free.size and not p.draining:
-                    p.table.reserve(arm, free)
-                limit = self._limit(arm, sw)
+                free = owner == FREE
+                if not p.draining and free.any():
+                    p.table.reserve(arm, sw.elements[free])
+                    owner[free] = arm  # what the table now says of them
+                limit = _limit_of(owner == arm, sw)
+                self._owners_seen[arm] = (auth, p.table.generation, p.draining)
                 if limit > auth.limit:
                     auth.limit = limit
                     self.guard_stats.extensions += 1
@@ -465,24 +528,19 @@ class Guarded(Timed):
         last report: the reported position projected on the path (the tool position on the tool
         line of a ``linear`` motion, the configuration on the joint line of a ``joint`` one),
         never less than the start of the segment the planner has located it in.  Cached per
-        report."""
+        report, and the projection per configuration (:class:`_Line`)."""
         sw = auth.sweep
-        seg_end = float(sw.s[min(rec.progress + 1, sw.segments)]) * length
         q = rec.q_report
         if q is None or rec.t_feedback is None:
-            return seg_end
+            return float(sw.s[min(rec.progress + 1, sw.segments)]) * length
         if auth.seen is not None and auth.seen[0] == rec.t_feedback:
             return max(auth.seen[1], float(sw.s[rec.progress]) * length)
-        if sw.model == "joint":
-            d = sw.q[-1] - sw.q[0]
-            x = q - sw.q[0]
-        else:
-            d = sw.tool_xyz[-1] - sw.tool_xyz[0]
-            x = self.planner.cell.arms[rec.index].kin.fk(q)[:3, 3] - sw.tool_xyz[0]
-        den = float(np.dot(d, d))
-        if den <= 1e-18:
-            return seg_end
-        u = float(np.dot(x, d)) / den
+        line = self._lines.get(rec.index)
+        if line is None or line.sweep is not sw:
+            line = self._lines[rec.index] = _Line(sw)
+        if line.den <= 1e-18:
+            return float(sw.s[min(rec.progress + 1, sw.segments)]) * length
+        u = line.fraction(q, self.planner.cell.arms[rec.index].kin)
         auth.seen = (rec.t_feedback, u * length)
         return max(u * length, float(sw.s[rec.progress]) * length)
 
