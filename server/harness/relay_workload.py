@@ -1,29 +1,35 @@
 """A workload designed to make the guard hold *moving* arms: the relay.
 
-Table 3 under ``guarded`` at 1× real time makes the guard send only pauses written with a
-motion's release (the arm not yet moving), so it says nothing about the daemon's time from a
-controller's report (or a tick) to the ``pause`` written for a moving arm.  In the relay the two
-arms of the paper's cell take turns at one spot in the middle of the common workspace:
+Table 3 under ``guarded`` makes the guard send only pauses written with a motion's release (the
+arm not yet moving), so it says nothing about the daemon's time from a controller's report (or a
+tick) to the ``pause`` written for a moving arm.  In the relay the two arms of the paper's cell
+take turns at a spot in the middle of the common workspace:
 
-- arm2 goes to the spot and flags ``S<k>``, dwells there (0.3 s: its work) and leaves straight back
-  to its own side along +y;
-- arm1 waits for that flag, then moves to the spot along the same line from its own side:
-  ``guarded`` releases it while arm2 is still leaving, right behind it, so the guard holds it
-  as its stop envelope meets the space arm2 has not yet freed, and resumes it as arm2 frees
-  more; then the roles swap (arm2 waits for arm1's ``S<k>``).
+- arm2 goes to its spot pose and flags ``S<k>``, dwells there (0.3 s: its work), leaves *up and
+  back* towards its own side, then returns to its waiting pose beside the common workspace;
+- arm1 waits for that flag, then moves along the line through the spot from its own side to
+  its spot pose, 20 mm from arm2's: ``guarded`` releases it while arm2 is still leaving, with the
+  first stretch of its path free, so it sets off; the rest stays held by arm2's arm until arm2 has
+  risen clear, which it cannot outrun, so the guard holds it on its way (or at its release, when
+  its limit is already within the stop envelope) and resumes it once arm2 has freed the space;
+  then the roles swap (arm2 waits for arm1's ``S<k>``).
 
 In lockstep (the same commands as a scenario file: :func:`relay_scenario_toml`, ``cospace bench
-run``) ``guarded`` holds almost every entry: 11 holds in 12 entries with six turns each.  Poses:
-mm and degrees in W, tool down (people type them); the spot (350, 0, 220) mm, the sides at
-|y| = 200 mm.
+run``) three turns per arm give 10 holds, 5 of them of a moving arm.  Poses: mm and degrees in W,
+tool down (people type them): the spot poses (350, ∓10, 220), the way out to (350, ∓150, 330),
+the waiting poses (350, ∓200, 220) (arm1 at y < 0, arm2 at y > 0).
 """
 
 from __future__ import annotations
 
 from cospace.clients.apps.common import PoseMmDeg, Step, TaskPlan, down, move
 
-SPOT: PoseMmDeg = down(350.0, 0.0, 220.0)
-"""The shared spot in the middle (mm)."""
+SPOT_Y_MM = 10.0
+"""|y| (mm) of each arm's spot pose, either side of the middle."""
+Z_MM = 220.0
+"""Height (mm) of the spot and waiting poses."""
+UP_MM = (150.0, 330.0)
+"""|y| and z (mm) of the pose an arm leaves the spot to: up and back towards its side."""
 SIDE_Y_MM = 200.0
 """|y| (mm) of each arm's waiting pose on its own side, on the line through the spot."""
 WORK_S = 0.3
@@ -34,16 +40,29 @@ FIRST = "arm2"
 """The arm that takes the spot first."""
 
 
+def _sign(arm: str) -> float:
+    return -1.0 if arm == "arm1" else 1.0
+
+
 def side(arm: str) -> PoseMmDeg:
     """``arm``'s waiting pose on its own side (mm): arm1 at y < 0, arm2 at y > 0."""
-    sign = -1.0 if arm == "arm1" else 1.0
-    return down(350.0, sign * SIDE_Y_MM, 220.0)
+    return down(350.0, _sign(arm) * SIDE_Y_MM, Z_MM)
+
+
+def spot(arm: str) -> PoseMmDeg:
+    """``arm``'s pose at the spot (mm)."""
+    return down(350.0, _sign(arm) * SPOT_Y_MM, Z_MM)
+
+
+def way_out(arm: str) -> PoseMmDeg:
+    """Where ``arm`` leaves the spot to (mm): up and back towards its own side."""
+    return down(350.0, _sign(arm) * UP_MM[0], UP_MM[1])
 
 
 def relay_plans(arm: str, turns: int = TURNS) -> list[TaskPlan]:
     """``arm``'s program as tasks (:func:`~cospace.clients.apps.common.run_plan`): to its side;
-    then per turn ``S<k>`` (to the spot, after the other arm's previous turn at it) and
-    ``L<k>`` (dwell, back to its side)."""
+    then per turn ``S<k>`` (to its spot pose, after the other arm's previous turn at it) and
+    ``L<k>`` (dwell, up and back, to its waiting pose)."""
     if arm not in ("arm1", "arm2"):
         raise ValueError(f"arm: the relay runs on the paper cell's arm1 and arm2, not {arm!r}")
     other = "arm1" if arm == "arm2" else "arm2"
@@ -51,10 +70,9 @@ def relay_plans(arm: str, turns: int = TURNS) -> list[TaskPlan]:
     for k in range(1, turns + 1):
         prior = k - 1 if arm == FIRST else k
         after = ((other, f"S{prior}"),) if prior >= 1 else ()
-        plans.append(TaskPlan(f"S{k}", (move(SPOT, f"spot {k}"),), after))
-        plans.append(
-            TaskPlan(f"L{k}", (Step("dwell", seconds=WORK_S), move(side(arm), f"leave {k}")))
-        )
+        plans.append(TaskPlan(f"S{k}", (move(spot(arm), f"spot {k}"),), after))
+        leave = (Step("dwell", seconds=WORK_S), move(way_out(arm), f"leave {k}"))
+        plans.append(TaskPlan(f"L{k}", (*leave, move(side(arm), f"wait {k}"))))
     return plans
 
 
@@ -93,7 +111,7 @@ def relay_scenario_toml(turns: int = TURNS) -> str:
 __all__ = [
     "FIRST",
     "SIDE_Y_MM",
-    "SPOT",
+    "SPOT_Y_MM",
     "TURNS",
     "WORK_S",
     "relay_plans",

@@ -183,6 +183,10 @@ class _Cadence:
         if self.last is not None:
             gap = now - self.last
             if gap > self.nominal * (1.0 + 1e-6):  # a tick's own rounding is no gap
+                # a monotonic queue: a gap no longer than a later one can never be the
+                # window's longest again, so the front is always the longest (O(1) per run)
+                while self._gaps and self._gaps[-1][1] <= gap:
+                    self._gaps.pop()
                 self._gaps.append((now, gap))
                 self.late += 1
                 self.longest = max(self.longest, gap)
@@ -194,7 +198,7 @@ class _Cadence:
             self._gaps.popleft()
         if not self._gaps:
             return self.nominal
-        return max([self.nominal, *(g for _t, g in self._gaps)])
+        return max(self.nominal, self._gaps[0][1])
 
 
 @dataclass
