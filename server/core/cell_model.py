@@ -143,6 +143,7 @@ class CellModel:
         self.common_count = int(np.count_nonzero(self.common_mask))
         self._occ_cache: dict[tuple[int, bytes], IntArray] = {}
         self._fixed: dict[int, IntArray] = {}
+        self._others_fixed: dict[int, IntArray] = {}
         self._sweep_cache: OrderedDict[
             tuple[int, float, bytes, bytes, bytes, bool, bool], PathSweep
         ] = OrderedDict()
@@ -389,12 +390,30 @@ class CellModel:
         self._fixed[arm] = occ
         return occ
 
+    def others_fixed_occupancy(self, arm: int) -> IntArray:
+        """Common elements some arm other than ``arm`` occupies in every configuration: the
+        union of their :meth:`fixed_occupancy` (flat indices, sorted, read-only; cached per arm,
+        a constant of the cell), so that a sweep is checked against all of them at once."""
+        hit = self._others_fixed.get(arm)
+        if hit is not None:
+            return hit
+        occ = np.empty(0, dtype=np.int64)
+        for other in self.arms:
+            if other.index != arm:
+                occ = intsets.union(occ, self.fixed_occupancy(other.index))
+        occ.setflags(write=False)
+        self._others_fixed[arm] = occ
+        return occ
+
     def check_clear_of_fixed(self, arm: int, sweep: PathSweep) -> None:
         """Raise :class:`OutOfWorkspace` if ``sweep`` needs elements another arm can never free.
 
         Such a motion could never be released: no step-aside moves another arm's base.
         """
-        for other in self.arms:
+        others = self.others_fixed_occupancy(arm)
+        if not (others.size and intsets.intersects(sweep.elements, others)):
+            return
+        for other in self.arms:  # name the first arm whose fixed elements the path needs
             if other.index == arm:
                 continue
             fixed = self.fixed_occupancy(other.index)

@@ -543,7 +543,7 @@ class VoxelGrid:
             before, after = before[keep], after[keep]
         mask = np.zeros(n_layers * B, dtype=np.bool_)
         mask[idx[dist2 <= before[:, None]]] = True
-        mask[idx[dist2 <= after[:, None]] + B] = True
+        mask[B:][idx[dist2 <= after[:, None]]] = True  # layer + 1, without shifting the hits
         return mask[B : (n_layers - 1) * B].reshape(n_layers - 2, B), box
 
     def _segment_runs(

@@ -116,6 +116,14 @@ def _inflated_radius(radius: float, chord: float) -> float:
     return radius + math.ceil(inflate * 1e4) / 1e4  # quantised to 0.1 mm: bounded stencil cache
 
 
+def _inflations(chord: FloatArray) -> FloatArray:
+    """:func:`_inflated_radius` of radius 0 for every segment's ``chord`` (k-1,), m, in one
+    pass: the same float operations elementwise, so the same values."""
+    inflate = 0.5 * chord * 1.1 + SWEEP_MARGIN
+    out: FloatArray = np.ceil(inflate * 1e4) / 1e4
+    return out
+
+
 def sweep_samples(
     kin: ArmKinematics,
     grid: VoxelGrid,
@@ -125,11 +133,13 @@ def sweep_samples(
     length: float,
     centres: FloatArray | None = None,
     tool: FloatArray | None = None,
+    chord: FloatArray | None = None,
 ) -> PathSweep:
     """Occupancy of the segments between the given joint samples (already dense enough).
 
     ``centres`` (k, n, 3) and ``tool`` (k, 3), W, m, are the samples' sphere centres and tool
-    positions when the caller has them already.
+    positions when the caller has them already, ``chord`` (k-1,), m, the segments' largest
+    sphere-centre displacements (:func:`_chords` of those centres).
     """
     k = len(q)
     if centres is None or tool is None:
@@ -141,14 +151,12 @@ def sweep_samples(
         elements = grid.occupied(centres[0], r0)
         first = last = np.zeros(elements.size, dtype=np.int64)
     else:
-        chord = _chords(centres)  # (k-1,)
-        if uniform:
-            seg_r = np.array([_inflated_radius(float(r0), ch) for ch in chord.tolist()])
-        else:  # (k-1, n): each sphere's own radius, inflated by its segment's bound
-            seg_r = (
-                np.asarray(r0)[None, :]
-                + np.array([_inflated_radius(0.0, ch) for ch in chord.tolist()])[:, None]
-            )
+        if chord is None or len(chord) != k - 1:
+            chord = _chords(centres)  # (k-1,)
+        inflation = _inflations(chord)
+        # the same sums as _inflated_radius(r0, chord), segment by segment; with radii of
+        # their own (k-1, n): each sphere's radius, inflated by its segment's bound
+        seg_r = float(r0) + inflation if uniform else np.asarray(r0)[None, :] + inflation[:, None]
         elements, first, last = grid.occupied_segments(centres, seg_r)
     return PathSweep(model, q, s, tool, elements, first, last, length, chord, centres)
 
@@ -164,6 +172,9 @@ class _Refiner:
         self.kin = kin
         self.config_at = config_at
         self.ends = ends
+        self.chord: FloatArray | None = None
+        """After :meth:`run`: :func:`_chords` (k-1,), m, of the samples it returned, when it
+        computed them last (else None)."""
 
     def run(
         self,
@@ -181,7 +192,9 @@ class _Refiner:
             jump = np.max(np.abs(q[1:] - q[:-1]), axis=1)
             split = np.flatnonzero((chord > MAX_SPHERE_STEP) | (jump > MAX_JOINT_STEP))
             if split.size == 0:
-                return self.refine_ends(q, s, centres, tool, det)
+                out = self.refine_ends(q, s, centres, tool, det)
+                self.chord = chord if out[0] is q else None
+                return out
             sm = 0.5 * (s[split] + s[split + 1])
             close = jump[split] <= MAX_JOINT_STEP
             qm = self.config_at.between_all(sm, q[split], q[split + 1], close, det[split])
@@ -419,16 +432,17 @@ def sweep_linear(
     s_all = np.linspace(0.0, 1.0, n + 1)
     q0 = np.asarray(q_start, dtype=np.float64)
     closed = _follow_closed_form(kin, cfg, q0, s_all, qt)
+    refiner = _Refiner(kin, cfg, refine_ends)
     if closed is not None:
         q, geometry = closed
-        q, s_arr, centres, tool, det = _Refiner(kin, cfg, refine_ends).run(q, s_all, geometry)
+        q, s_arr, centres, tool, det = refiner.run(q, s_all, geometry)
     else:
         q_list = _follow_iterative(cfg, q0, s_all)
         if qt is not None:
             q_list[-1] = qt
-        q, s_arr, centres, tool, det = _Refiner(kin, cfg, refine_ends).run(np.stack(q_list), s_all)
+        q, s_arr, centres, tool, det = refiner.run(np.stack(q_list), s_all)
     _check_one_branch(kin, det, s_arr)
-    return sweep_samples(kin, grid, q, s_arr, "linear", length, centres, tool)
+    return sweep_samples(kin, grid, q, s_arr, "linear", length, centres, tool, refiner.chord)
 
 
 def _follow_iterative(cfg: _LinearConfigAt, q0: FloatArray, s_all: FloatArray) -> list[FloatArray]:
@@ -505,11 +519,10 @@ def sweep_joint(
     n = max(1, math.ceil(float(np.max(np.abs(q1 - q0))) / 0.05))
     s_list = [float(v) for v in np.linspace(0.0, 1.0, n + 1)]
     q_list = [cfg(sv, q0) for sv in s_list]
-    q, s_arr, centres, tool, _ = _Refiner(kin, cfg, refine_ends).run(
-        np.stack(q_list), np.array(s_list)
-    )
+    refiner = _Refiner(kin, cfg, refine_ends)
+    q, s_arr, centres, tool, _ = refiner.run(np.stack(q_list), np.array(s_list))
     length = float(np.sum(np.linalg.norm(np.diff(tool, axis=0), axis=1)))
-    return sweep_samples(kin, grid, q, s_arr, "joint", length, centres, tool)
+    return sweep_samples(kin, grid, q, s_arr, "joint", length, centres, tool, refiner.chord)
 
 
 def sweep_rest(kin: ArmKinematics, grid: VoxelGrid, q: FloatArray) -> PathSweep:
