@@ -68,7 +68,7 @@ def _two_link(
     ur = A.real + B.real * cphi - B.imag * sphi
     ui = A.imag + B.real * sphi + B.imag * cphi
     q2 = np.arctan2(Vi, Vr)[..., None] - np.arctan2(ui, ur)
-    return q2, phi, np.broadcast_to(reach[..., None], phi.shape)
+    return q2, phi, np.repeat(reach[..., None], 2, axis=-1)  # (S, 2): as phi
 
 
 def follow_nearest(
@@ -95,10 +95,10 @@ def follow_nearest(
         D = cand[1:] - chain[:-1, None, :]  # (k-1, m, 6): from the chain to every solution
         D -= TWO_PI * np.round(D / TWO_PI)
         dist = np.where(exists[1:], np.einsum("kbj,kbj->kb", D, D), np.inf)
-        if bool(np.all(np.argmin(dist, axis=1) == b)):
+        if bool((np.argmin(dist, axis=1) == b).all()):
             steps_arr = np.concatenate([d0[b][None, :], D[:, b]])
             q = q_start + np.cumsum(steps_arr, axis=0)
-            ok = exists[:, b] & np.all((q >= q_lower - 1e-9) & (q <= q_upper + 1e-9), axis=1)
+            ok = exists[:, b] & ((q >= q_lower - 1e-9) & (q <= q_upper + 1e-9)).all(axis=1)
             return q, ok
     choice = [b]
     steps = [d0[b]]
@@ -114,7 +114,7 @@ def follow_nearest(
             b = b2
     q = q_start + np.cumsum(np.stack(steps), axis=0)
     idx = np.arange(k)
-    ok = exists[idx, choice] & np.all((q >= q_lower - 1e-9) & (q <= q_upper + 1e-9), axis=1)
+    ok = exists[idx, choice] & ((q >= q_lower - 1e-9) & (q <= q_upper + 1e-9)).all(axis=1)
     return q, ok
 
 
@@ -219,11 +219,11 @@ class SphericalWristIk:
     ) -> tuple[FloatArray, BoolArray]:
         """Every solution for tool poses ``R`` (k, 3, 3), ``p`` (k, 3) in B.
 
-        ``seed`` (k, 6) only fills in the free joint of a singular solution (joint 1 with the
-        wrist centre on axis 1, joint 4 with joint 5 at 0 or pi).  Returns ``(q, ok)``: ``q``
-        (k, 8, 6) rad with every angle in (-pi, pi], ``ok`` (k, 8) whether that solution exists
-        (the wrist centre is within reach for that choice of joint 1); joint limits are not
-        applied.
+        ``seed`` (k, 6) or (1, 6), rad, only fills in the free joint of a singular solution
+        (joint 1 with the wrist centre on axis 1, joint 4 with joint 5 at 0 or pi).  Returns
+        ``(q, ok)``: ``q`` (k, 8, 6) rad with every angle in (-pi, pi], ``ok`` (k, 8) whether
+        that solution exists (the wrist centre is within reach for that choice of joint 1);
+        joint limits are not applied.
         """
         k = len(p)
         Wc = p + R @ self.centre_in_tool  # wrist centre targets (k, 3)
@@ -231,7 +231,7 @@ class SphericalWristIk:
         q1a = np.arctan2(rn, re)
         rho = np.hypot(re, rn)
         sing1 = rho < SINGULAR_TOL
-        if np.any(sing1):
+        if sing1.any():
             q1a = np.where(sing1, seed[:, 0], q1a)
         q1 = q1a[:, None] + np.array([0.0, math.pi])  # (k, 2)
         # planar coordinates (along w1, e0) of the wrist centre turned back by -q1, from joint 2
@@ -264,7 +264,7 @@ class SphericalWristIk:
         q[..., 0, 5] = np.arctan2(m01, m02)
         q[..., 1, 5] = np.arctan2(-m01, -m02)
         sing5 = s5 < SINGULAR_TOL
-        if np.any(sing5):
+        if sing5.any():
             # joint 4 keeps the seed's value; Rx(gamma) = Ry(-q5) Rx(-q4) M
             for f in (0, 1):
                 q4s = np.broadcast_to(seed[:, 3, None, None], s5.shape)
@@ -275,7 +275,7 @@ class SphericalWristIk:
         q[..., 5] *= self.sign6
         sol = q.reshape(k, 8, 6)
         sol -= TWO_PI * np.round(sol / TWO_PI)  # (-pi, pi]
-        ok = np.broadcast_to(reach2[:, :, :, None], (k, 2, 2, 2)).reshape(k, 8)
+        ok = np.repeat(reach2, 2, axis=2).reshape(k, 8)  # (k, 2, 2) per wrist flip
         return sol, ok
 
     def follow(
@@ -285,7 +285,7 @@ class SphericalWristIk:
         joint space, whole turns folded) to the solution before it, the first nearest to
         ``q_start``.  Returns ``(q, ok)``: ``q`` (k, 6) continuous (no wrapping), ``ok`` (k,)
         whether that solution exists and lies inside the joint limits."""
-        cand, exists = self.solutions(R, p, np.broadcast_to(q_start, (len(p), 6)))
+        cand, exists = self.solutions(R, p, q_start[None, :])
         return follow_nearest(cand, exists, q_start, self.q_lower, self.q_upper)
 
 
@@ -431,7 +431,7 @@ class OffsetWristIk:
     ) -> tuple[FloatArray, BoolArray]:
         """Every solution for tool poses ``R`` (k, 3, 3), ``p`` (k, 3) in B (m).
 
-        ``seed`` (k, 6), rad, only fills in the free joint of a singular solution (see the
+        ``seed`` (k, 6) or (1, 6), rad, only fills in the free joint of a singular solution (see the
         class docstring).  Returns ``(q, ok)``: ``q`` (k, 8, 6) rad with every angle in
         (-pi, pi], ordered (shoulder, wrist flip, elbow); ``ok`` (k, 8) whether that solution
         exists (``Q56`` outside the cylinder of radius ``|d|`` about axis 1, ``c45`` within
@@ -447,7 +447,7 @@ class OffsetWristIk:
         sing1 = rho < SINGULAR_TOL
         beta = np.arctan2(rn, re)
         delta = np.arcsin(np.clip(d / np.maximum(rho, SINGULAR_TOL), -1.0, 1.0))
-        if np.any(sing1):
+        if sing1.any():
             beta = np.where(sing1, seed[:, 0] + delta, beta)
         q1 = np.stack([beta - delta, beta - math.pi + delta], axis=1)  # (k, 2)
         side = np.sqrt(np.maximum(rho * rho - d * d, 0.0))
@@ -467,7 +467,7 @@ class OffsetWristIk:
         psi = np.stack([np.arctan2(m10, -m20), np.arctan2(-m10, m20)], axis=2)
         c6 = np.stack([np.arctan2(m01, m02), np.arctan2(-m01, -m02)], axis=2)
         sing5 = s5 < SINGULAR_TOL
-        if np.any(sing5):
+        if sing5.any():
             # psi keeps the seed's value; Rx(c6) = Ry(-q5) Rx(-psi) M
             s4 = self.sign4
             seed_psi = s4 * (seed[:, 1] + self.sign3 * seed[:, 2]) + seed[:, 3]
@@ -505,7 +505,7 @@ class OffsetWristIk:
     ) -> tuple[FloatArray, BoolArray]:
         """As :meth:`SphericalWristIk.follow`: solutions along poses ``R`` (k, 3, 3), ``p``
         (k, 3) in B (m), each nearest the one before, the first nearest ``q_start`` (rad)."""
-        cand, exists = self.solutions(R, p, np.broadcast_to(q_start, (len(p), 6)))
+        cand, exists = self.solutions(R, p, q_start[None, :])
         return follow_nearest(cand, exists, q_start, self.q_lower, self.q_upper)
 
 

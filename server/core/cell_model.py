@@ -168,7 +168,7 @@ class CellModel:
     def outside_reach(self, arm: int, p: FloatArray) -> str | None:
         """Why tool position ``p`` (3,), W, m, is beyond ``arm``'s reach box, or None."""
         lo, hi = self.reach_box(arm)
-        if bool(np.all((p >= lo) & (p <= hi))):
+        if bool(((p >= lo) & (p <= hi)).all()):
             return None
         where = ", ".join(f"{p[i]:.6g}" for i in range(3))
         box = ", ".join(
@@ -227,8 +227,8 @@ class CellModel:
                 raise ValueError(f"centres: {len(centres)} rows for {n} link spheres per sample")
             r = np.tile(radii, len(centres) // n)  # the samples of a sweep, flattened
             rc = r[:, None]
-        inside = np.all(
-            (centres - rc >= self.cws_lo - 1e-9) & (centres + rc <= self.cws_hi + 1e-9), axis=1
+        inside = ((centres - rc >= self.cws_lo - 1e-9) & (centres + rc <= self.cws_hi + 1e-9)).all(
+            axis=1
         )
         normals, offsets = self._ews_planes[arm]
         signed = centres[:, :2] @ normals.T - offsets  # (n, others); > 0: the other's side

@@ -137,10 +137,21 @@ class SerialChain:
             np.matmul(H[:, j], local[:, j], out=H[:, j + 1])
         return Placements(H)
 
-    def points(self, pl: Placements, joint: npt.NDArray[np.int64], local: FloatArray) -> FloatArray:
+    def points(
+        self,
+        pl: Placements,
+        joint: npt.NDArray[np.int64],
+        local: FloatArray,
+        local_h: FloatArray | None = None,
+    ) -> FloatArray:
         """Points (k, m, 3) fixed in joint frames: point ``i`` at ``local[i]`` (m, 3) in frame
-        ``joint[i]``."""
-        lh = np.concatenate([local, np.ones((len(local), 1))], axis=1)
+        ``joint[i]`` (``local_h``: the same points with a fourth coordinate 1, (m, 4), when the
+        caller keeps them)."""
+        lh = (
+            np.concatenate([local, np.ones((len(local), 1))], axis=1)
+            if local_h is None
+            else local_h
+        )
         return np.asarray(np.einsum("kmij,mj->kmi", pl.H[:, joint, :3, :], lh), dtype=np.float64)
 
     def jacobian_det(self, pl: Placements, point: FloatArray) -> FloatArray:

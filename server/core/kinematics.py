@@ -142,6 +142,9 @@ class ArmKinematics:
         tool = self.model.frames[self.tool_frame_id]
         self._tool_joint = np.array([int(tool.parentJoint)], dtype=np.int64)
         self._tool_local = np.asarray(tool.placement.translation, dtype=np.float64)[None, :]
+        self._tool_local_h = np.concatenate([self._tool_local, np.ones((1, 1))], axis=1)
+        self._det_memo: tuple[bytes, float] = (b"", 0.0)
+        """:meth:`jacobian_det` of the configuration it was last asked for (its bytes)."""
         self.chain: SerialChain | None = SerialChain.from_model(self.model, self.X_WB)
         """Batched FK of the arm placed in W, or None (then the batch methods loop)."""
         self._damping = IK_DAMPING * np.eye(6)
@@ -212,29 +215,52 @@ class ArmKinematics:
         if self.chain is None:
             return np.stack([self.sphere_centres(q) for q in qs])
         pl = self.chain.placements(qs)
-        return self.chain.points(pl, self._sphere_joint, self._sphere_local)
+        return self.chain.points(pl, self._sphere_joint, self._sphere_local, self._sphere_local_h)
+
+    def _centres_and_tool(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """:meth:`sphere_centres` (n, 3) and the tool position of :meth:`fk` (3,), W, m, at
+        ``q`` (rad) from one Pinocchio forward pass (the same values as the two calls)."""
+        if self._prefetched:
+            hit = self._prefetched.get(np.asarray(q, dtype=np.float64).tobytes())
+            if hit is not None:
+                return hit, self.fk(q)[:3, 3]
+        pin.forwardKinematics(self.model, self.data, q)
+        H = np.array([M.homogeneous for M in self.data.oMi])
+        p_B = (H[self._sphere_joint, :3] @ self._sphere_local_h[:, :, None])[:, :, 0]
+        centres: FloatArray = p_B @ self.X_WB[:3, :3].T + self.X_WB[:3, 3]
+        oMf = pin.updateFramePlacement(self.model, self.data, self.tool_frame_id)
+        X = self._oMb * oMf
+        return centres, np.asarray(X.homogeneous, dtype=np.float64)[:3, 3]
 
     def path_geometry(self, qs: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Sphere centres (k, n, 3) and tool positions (k, 3) in W, m, and ``det J`` (k,) of
         the tool Jacobian (m and rad; 0 for an arm with other than 6 joints), at ``qs``."""
         qs = np.asarray(qs, dtype=np.float64).reshape(-1, self.nq)
         if self.chain is None or self.nq != 6 or len(qs) <= BATCH_MIN:
-            centres = np.stack([self.sphere_centres(q) for q in qs])
-            tool = np.stack([self.fk(q)[:3, 3] for q in qs])
+            both = [self._centres_and_tool(q) for q in qs]
+            centres = np.stack([c for c, _ in both])
+            tool = np.stack([t for _, t in both])
             return centres, tool, np.array([self.jacobian_det(q) for q in qs])
         pl = self.chain.placements(qs)
-        centres = self.chain.points(pl, self._sphere_joint, self._sphere_local)
-        tool = self.chain.points(pl, self._tool_joint, self._tool_local)[:, 0]
+        centres = self.chain.points(
+            pl, self._sphere_joint, self._sphere_local, self._sphere_local_h
+        )
+        tool = self.chain.points(pl, self._tool_joint, self._tool_local, self._tool_local_h)[:, 0]
         return centres, tool, self.chain.jacobian_det(pl, tool)
 
     def jacobian_det(self, q: FloatArray) -> float:
         """``det`` of the 6x6 tool Jacobian (``LOCAL``, m and rad) at ``q``; 0 unless nq = 6."""
         if self.nq != 6:
             return 0.0
+        key = np.asarray(q, dtype=np.float64).tobytes()
+        if self._det_memo[0] == key:  # a path sample's det is often asked for twice
+            return self._det_memo[1]
         J = pin.computeFrameJacobian(
             self.model, self.data, q, self.tool_frame_id, pin.ReferenceFrame.LOCAL
         )
-        return _det(J)
+        det = _det(J)
+        self._det_memo = (key, det)
+        return det
 
     # ----------------------------------------------------------------- inverse
     def ik_nearest(

@@ -161,6 +161,15 @@ def sweep_samples(
     return PathSweep(model, q, s, tool, elements, first, last, length, chord, centres)
 
 
+def _merged(a: FloatArray, b: FloatArray, old: BoolArray, new_at: IntArray) -> FloatArray:
+    """Rows of ``a`` (k, ...) at the set entries of ``old`` (k + m,), rows of ``b`` (m, ...) at
+    ``new_at`` (m,): what ``np.insert`` makes, in two assignments."""
+    out = np.empty((len(old), *a.shape[1:]), dtype=np.float64)
+    out[old] = a
+    out[new_at] = b
+    return out
+
+
 class _Refiner:
     """Subdivides segments whose spheres move more than MAX_SPHERE_STEP or whose joints jump.
 
@@ -199,12 +208,15 @@ class _Refiner:
             close = jump[split] <= MAX_JOINT_STEP
             qm = self.config_at.between_all(sm, q[split], q[split + 1], close, det[split])
             cm, tm, dm = kin.path_geometry(qm)
-            at = split + 1
-            q = np.insert(q, at, qm, axis=0)
-            s = np.insert(s, at, sm)
-            centres = np.insert(centres, at, cm, axis=0)
-            tool = np.insert(tool, at, tm, axis=0)
-            det = np.insert(det, at, dm)
+            # each midpoint right after the start of its segment (np.insert at split + 1)
+            new_at = split + 1 + np.arange(split.size)
+            old = np.ones(len(q) + split.size, dtype=np.bool_)
+            old[new_at] = False
+            q = _merged(q, qm, old, new_at)
+            s = _merged(s, sm, old, new_at)
+            centres = _merged(centres, cm, old, new_at)
+            tool = _merged(tool, tm, old, new_at)
+            det = _merged(det, dm, old, new_at)
         jump = np.max(np.abs(q[1:] - q[:-1]), axis=1)
         bad = np.flatnonzero(jump > MAX_JOINT_STEP)
         if bad.size:
@@ -325,7 +337,7 @@ class _LinearConfigAt(_ConfigAt):
         assert got is not None
         qm, ok = got
         ok &= close & (np.abs(qm - qa).max(axis=1) <= MAX_JOINT_STEP)
-        if np.any(ok):
+        if ok.any():
             _, _, dm = kin.path_geometry(qm[ok])
             same = (np.abs(det_a[ok]) < SINGULAR_DET) | (np.abs(dm) < SINGULAR_DET)
             same |= (det_a[ok] > 0) == (dm > 0)
@@ -490,7 +502,7 @@ def _follow_closed_form(
     det = geometry[2]
     sign = np.where(np.abs(det) < SINGULAR_DET, 0, np.sign(det))
     nz = sign[sign != 0]
-    if nz.size and np.any(nz != nz[0]):
+    if nz.size and bool((nz != nz[0]).any()):
         return None
     return q, geometry
 

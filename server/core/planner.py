@@ -721,7 +721,7 @@ class Planner:
             rec.last_q_target = q
             return None
         X = np.asarray(command.X_WT, dtype=np.float64)
-        if X.shape != (4, 4) or not np.all(np.isfinite(X)):
+        if X.shape != (4, 4) or not np.isfinite(X).all():
             return "bad_command", "X_WT must be a finite 4x4 homogeneous matrix (m)"
         R = X[:3, :3]
         # np.allclose(R.T @ R, I, atol=1e-6) and det R > 0, without their call overhead
