@@ -144,8 +144,9 @@ def sweep_samples(
     k = len(q)
     if centres is None or tool is None:
         centres, tool, _ = kin.path_geometry(q)
-    uniform = kin.lms.uniform
-    r0 = (kin.lms.radius if uniform else kin.sphere_radii) + kin.tracking_margin
+    # radius_arg: the one radius of a uniform model (a float, kept by the arm), else the radii
+    uniform = isinstance(kin.radius_arg, float)
+    r0 = kin.radius_arg + kin.tracking_margin
     if k == 1:
         chord = np.zeros(1)
         elements = grid.occupied(centres[0], r0)
