@@ -143,6 +143,7 @@ class CellModel:
         self.common_count = int(np.count_nonzero(self.common_mask))
         self._occ_cache: dict[tuple[int, bytes], IntArray] = {}
         self._fixed: dict[int, IntArray] = {}
+        self._others_fixed: dict[int, IntArray] = {}
         self._sweep_cache: OrderedDict[
             tuple[int, float, bytes, bytes, bytes, bool, bool], PathSweep
         ] = OrderedDict()
@@ -167,7 +168,7 @@ class CellModel:
     def outside_reach(self, arm: int, p: FloatArray) -> str | None:
         """Why tool position ``p`` (3,), W, m, is beyond ``arm``'s reach box, or None."""
         lo, hi = self.reach_box(arm)
-        if bool(np.all((p >= lo) & (p <= hi))):
+        if bool(((p >= lo) & (p <= hi)).all()):
             return None
         where = ", ".join(f"{p[i]:.6g}" for i in range(3))
         box = ", ".join(
@@ -226,8 +227,8 @@ class CellModel:
                 raise ValueError(f"centres: {len(centres)} rows for {n} link spheres per sample")
             r = np.tile(radii, len(centres) // n)  # the samples of a sweep, flattened
             rc = r[:, None]
-        inside = np.all(
-            (centres - rc >= self.cws_lo - 1e-9) & (centres + rc <= self.cws_hi + 1e-9), axis=1
+        inside = ((centres - rc >= self.cws_lo - 1e-9) & (centres + rc <= self.cws_hi + 1e-9)).all(
+            axis=1
         )
         normals, offsets = self._ews_planes[arm]
         signed = centres[:, :2] @ normals.T - offsets  # (n, others); > 0: the other's side
@@ -389,12 +390,30 @@ class CellModel:
         self._fixed[arm] = occ
         return occ
 
+    def others_fixed_occupancy(self, arm: int) -> IntArray:
+        """Common elements some arm other than ``arm`` occupies in every configuration: the
+        union of their :meth:`fixed_occupancy` (flat indices, sorted, read-only; cached per arm,
+        a constant of the cell), so that a sweep is checked against all of them at once."""
+        hit = self._others_fixed.get(arm)
+        if hit is not None:
+            return hit
+        occ = np.empty(0, dtype=np.int64)
+        for other in self.arms:
+            if other.index != arm:
+                occ = intsets.union(occ, self.fixed_occupancy(other.index))
+        occ.setflags(write=False)
+        self._others_fixed[arm] = occ
+        return occ
+
     def check_clear_of_fixed(self, arm: int, sweep: PathSweep) -> None:
         """Raise :class:`OutOfWorkspace` if ``sweep`` needs elements another arm can never free.
 
         Such a motion could never be released: no step-aside moves another arm's base.
         """
-        for other in self.arms:
+        others = self.others_fixed_occupancy(arm)
+        if not (others.size and intsets.intersects(sweep.elements, others)):
+            return
+        for other in self.arms:  # name the first arm whose fixed elements the path needs
             if other.index == arm:
                 continue
             fixed = self.fixed_occupancy(other.index)

@@ -116,6 +116,14 @@ def _inflated_radius(radius: float, chord: float) -> float:
     return radius + math.ceil(inflate * 1e4) / 1e4  # quantised to 0.1 mm: bounded stencil cache
 
 
+def _inflations(chord: FloatArray) -> FloatArray:
+    """:func:`_inflated_radius` of radius 0 for every segment's ``chord`` (k-1,), m, in one
+    pass: the same float operations elementwise, so the same values."""
+    inflate = 0.5 * chord * 1.1 + SWEEP_MARGIN
+    out: FloatArray = np.ceil(inflate * 1e4) / 1e4
+    return out
+
+
 def sweep_samples(
     kin: ArmKinematics,
     grid: VoxelGrid,
@@ -125,32 +133,42 @@ def sweep_samples(
     length: float,
     centres: FloatArray | None = None,
     tool: FloatArray | None = None,
+    chord: FloatArray | None = None,
 ) -> PathSweep:
     """Occupancy of the segments between the given joint samples (already dense enough).
 
     ``centres`` (k, n, 3) and ``tool`` (k, 3), W, m, are the samples' sphere centres and tool
-    positions when the caller has them already.
+    positions when the caller has them already, ``chord`` (k-1,), m, the segments' largest
+    sphere-centre displacements (:func:`_chords` of those centres).
     """
     k = len(q)
     if centres is None or tool is None:
         centres, tool, _ = kin.path_geometry(q)
-    uniform = kin.lms.uniform
-    r0 = (kin.lms.radius if uniform else kin.sphere_radii) + kin.tracking_margin
+    # radius_arg: the one radius of a uniform model (a float, kept by the arm), else the radii
+    uniform = isinstance(kin.radius_arg, float)
+    r0 = kin.radius_arg + kin.tracking_margin
     if k == 1:
         chord = np.zeros(1)
         elements = grid.occupied(centres[0], r0)
         first = last = np.zeros(elements.size, dtype=np.int64)
     else:
-        chord = _chords(centres)  # (k-1,)
-        if uniform:
-            seg_r = np.array([_inflated_radius(float(r0), ch) for ch in chord.tolist()])
-        else:  # (k-1, n): each sphere's own radius, inflated by its segment's bound
-            seg_r = (
-                np.asarray(r0)[None, :]
-                + np.array([_inflated_radius(0.0, ch) for ch in chord.tolist()])[:, None]
-            )
+        if chord is None or len(chord) != k - 1:
+            chord = _chords(centres)  # (k-1,)
+        inflation = _inflations(chord)
+        # the same sums as _inflated_radius(r0, chord), segment by segment; with radii of
+        # their own (k-1, n): each sphere's radius, inflated by its segment's bound
+        seg_r = float(r0) + inflation if uniform else np.asarray(r0)[None, :] + inflation[:, None]
         elements, first, last = grid.occupied_segments(centres, seg_r)
     return PathSweep(model, q, s, tool, elements, first, last, length, chord, centres)
+
+
+def _merged(a: FloatArray, b: FloatArray, old: BoolArray, new_at: IntArray) -> FloatArray:
+    """Rows of ``a`` (k, ...) at the set entries of ``old`` (k + m,), rows of ``b`` (m, ...) at
+    ``new_at`` (m,): what ``np.insert`` makes, in two assignments."""
+    out = np.empty((len(old), *a.shape[1:]), dtype=np.float64)
+    out[old] = a
+    out[new_at] = b
+    return out
 
 
 class _Refiner:
@@ -164,6 +182,9 @@ class _Refiner:
         self.kin = kin
         self.config_at = config_at
         self.ends = ends
+        self.chord: FloatArray | None = None
+        """After :meth:`run`: :func:`_chords` (k-1,), m, of the samples it returned, when it
+        computed them last (else None)."""
 
     def run(
         self,
@@ -181,17 +202,22 @@ class _Refiner:
             jump = np.max(np.abs(q[1:] - q[:-1]), axis=1)
             split = np.flatnonzero((chord > MAX_SPHERE_STEP) | (jump > MAX_JOINT_STEP))
             if split.size == 0:
-                return self.refine_ends(q, s, centres, tool, det)
+                out = self.refine_ends(q, s, centres, tool, det)
+                self.chord = chord if out[0] is q else None
+                return out
             sm = 0.5 * (s[split] + s[split + 1])
             close = jump[split] <= MAX_JOINT_STEP
             qm = self.config_at.between_all(sm, q[split], q[split + 1], close, det[split])
             cm, tm, dm = kin.path_geometry(qm)
-            at = split + 1
-            q = np.insert(q, at, qm, axis=0)
-            s = np.insert(s, at, sm)
-            centres = np.insert(centres, at, cm, axis=0)
-            tool = np.insert(tool, at, tm, axis=0)
-            det = np.insert(det, at, dm)
+            # each midpoint right after the start of its segment (np.insert at split + 1)
+            new_at = split + 1 + np.arange(split.size)
+            old = np.ones(len(q) + split.size, dtype=np.bool_)
+            old[new_at] = False
+            q = _merged(q, qm, old, new_at)
+            s = _merged(s, sm, old, new_at)
+            centres = _merged(centres, cm, old, new_at)
+            tool = _merged(tool, tm, old, new_at)
+            det = _merged(det, dm, old, new_at)
         jump = np.max(np.abs(q[1:] - q[:-1]), axis=1)
         bad = np.flatnonzero(jump > MAX_JOINT_STEP)
         if bad.size:
@@ -312,7 +338,7 @@ class _LinearConfigAt(_ConfigAt):
         assert got is not None
         qm, ok = got
         ok &= close & (np.abs(qm - qa).max(axis=1) <= MAX_JOINT_STEP)
-        if np.any(ok):
+        if ok.any():
             _, _, dm = kin.path_geometry(qm[ok])
             same = (np.abs(det_a[ok]) < SINGULAR_DET) | (np.abs(dm) < SINGULAR_DET)
             same |= (det_a[ok] > 0) == (dm > 0)
@@ -419,16 +445,17 @@ def sweep_linear(
     s_all = np.linspace(0.0, 1.0, n + 1)
     q0 = np.asarray(q_start, dtype=np.float64)
     closed = _follow_closed_form(kin, cfg, q0, s_all, qt)
+    refiner = _Refiner(kin, cfg, refine_ends)
     if closed is not None:
         q, geometry = closed
-        q, s_arr, centres, tool, det = _Refiner(kin, cfg, refine_ends).run(q, s_all, geometry)
+        q, s_arr, centres, tool, det = refiner.run(q, s_all, geometry)
     else:
         q_list = _follow_iterative(cfg, q0, s_all)
         if qt is not None:
             q_list[-1] = qt
-        q, s_arr, centres, tool, det = _Refiner(kin, cfg, refine_ends).run(np.stack(q_list), s_all)
+        q, s_arr, centres, tool, det = refiner.run(np.stack(q_list), s_all)
     _check_one_branch(kin, det, s_arr)
-    return sweep_samples(kin, grid, q, s_arr, "linear", length, centres, tool)
+    return sweep_samples(kin, grid, q, s_arr, "linear", length, centres, tool, refiner.chord)
 
 
 def _follow_iterative(cfg: _LinearConfigAt, q0: FloatArray, s_all: FloatArray) -> list[FloatArray]:
@@ -476,7 +503,7 @@ def _follow_closed_form(
     det = geometry[2]
     sign = np.where(np.abs(det) < SINGULAR_DET, 0, np.sign(det))
     nz = sign[sign != 0]
-    if nz.size and np.any(nz != nz[0]):
+    if nz.size and bool((nz != nz[0]).any()):
         return None
     return q, geometry
 
@@ -505,11 +532,10 @@ def sweep_joint(
     n = max(1, math.ceil(float(np.max(np.abs(q1 - q0))) / 0.05))
     s_list = [float(v) for v in np.linspace(0.0, 1.0, n + 1)]
     q_list = [cfg(sv, q0) for sv in s_list]
-    q, s_arr, centres, tool, _ = _Refiner(kin, cfg, refine_ends).run(
-        np.stack(q_list), np.array(s_list)
-    )
+    refiner = _Refiner(kin, cfg, refine_ends)
+    q, s_arr, centres, tool, _ = refiner.run(np.stack(q_list), np.array(s_list))
     length = float(np.sum(np.linalg.norm(np.diff(tool, axis=0), axis=1)))
-    return sweep_samples(kin, grid, q, s_arr, "joint", length, centres, tool)
+    return sweep_samples(kin, grid, q, s_arr, "joint", length, centres, tool, refiner.chord)
 
 
 def sweep_rest(kin: ArmKinematics, grid: VoxelGrid, q: FloatArray) -> PathSweep:
