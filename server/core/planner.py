@@ -135,6 +135,9 @@ class ArmRecord:
     """Planner time (s) the command in flight was released."""
     moved: bool = False
     """A used report has shown the arm moving since the command in flight was released."""
+    t_held_seen: float = -math.inf
+    """Planner time (s) the frozen-feedback watchdog last found the arm held (by the method or
+    paused): it counts from the end of a hold as from a release."""
     frozen: bool = False
     """``stale`` because reports stopped changing while a motion should be moving."""
     clock: FeedbackClock = field(default_factory=FeedbackClock)
@@ -617,11 +620,14 @@ class Planner:
             or not isinstance(rec.inflight, PtpMove)
             or sweep is None
             or rec.q_report is None
-            or self.method.holds(rec, now)
-            or rec.paused
         ):
             return False
+        if self.method.holds(rec, now) or rec.paused:
+            rec.t_held_seen = now
+            return False
         since = rec.t_changed if rec.moved else rec.t_released + self.expect_still
+        # a hold just lifted: the arm gets the time to start again that a release gets
+        since = max(since, rec.t_held_seen + self.expect_still)
         if now - since <= self.stale_after:
             return False
         # standing at the end of the path, waiting for the controller's done, is no freeze

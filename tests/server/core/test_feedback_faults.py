@@ -193,3 +193,24 @@ def test_an_arm_that_leaves_its_reservation_is_stopped_not_only_the_others_held(
     stops = [a for a in out if isinstance(a, Stop)]
     assert [s.arm for s in stops] == ["arm1"]
     assert "fault" in f.p.holds_of(f.p.arm("arm2"), 0.1)
+
+
+def test_an_arm_held_from_its_release_gets_time_to_start_when_the_hold_ends(
+    paper_cell: CellModel,
+) -> None:
+    """A motion held (by the method) from its release for longer than ``stale_after``: when the
+    hold ends, the watchdog counts from then as from a release — no frozen fault while the arm
+    is given the time to start — and still fires if it then never moves."""
+    f = Feeder(paper_cell)
+    held_until = 3.0
+    f.p.method.holds = lambda rec, now: rec.name == "arm1" and now < held_until  # type: ignore[method-assign]
+    _cmd, path = start_move(f)
+    t = 0.0
+    while t < held_until + f.p.expect_still:
+        t = round(t + PERIOD, 6)
+        f.step(path[0], t)  # held: standing at the start
+    assert not f.faults("arm1", "stale_feedback"), "frozen fired right after a hold ended"
+    while t < held_until + f.p.expect_still + f.p.stale_after + 0.2:
+        t = round(t + PERIOD, 6)
+        f.step(path[0], t)
+    assert f.faults("arm1", "stale_feedback"), "an arm that never starts after a hold is missed"
