@@ -42,6 +42,26 @@ singular: the free joint keeps the seed's value."""
 TWO_PI = 2.0 * math.pi
 
 
+def _zero_geometry(model: pin.Model) -> tuple[pin.Data, FloatArray, FloatArray] | None:
+    """A serial 6R chain's joint origins ``o`` and unit axes ``w`` ((6, 3) each, in the base
+    frame B, m) at the zero configuration, with its data there (frame placements updated); None
+    for a model of another shape (not six revolute joints in one chain, or axes not unit)."""
+    if int(model.nq) != 6 or int(model.njoints) != 7:
+        return None
+    if [int(p) for p in model.parents] != [0, 0, 1, 2, 3, 4, 5]:
+        return None
+    data = model.createData()
+    q0 = np.zeros(6)
+    pin.forwardKinematics(model, data, q0)
+    pin.updateFramePlacements(model, data)
+    J = pin.computeJointJacobians(model, data, q0)
+    o = np.array([data.oMi[j].translation for j in range(1, 7)], dtype=np.float64)
+    w = np.array(J[3:, :].T, dtype=np.float64)  # angular part of each column: the axes
+    if not np.allclose(np.linalg.norm(w, axis=1), 1.0, atol=GEOMETRY_TOL):
+        return None
+    return data, o, w
+
+
 def _skew(a: FloatArray) -> FloatArray:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
@@ -155,19 +175,10 @@ class SphericalWristIk:
     @classmethod
     def from_model(cls, model: pin.Model, tool_frame_id: int) -> SphericalWristIk | None:
         """The solver of ``model`` (tool frame ``tool_frame_id``), or None if it does not fit."""
-        if int(model.nq) != 6 or int(model.njoints) != 7:
+        zero = _zero_geometry(model)
+        if zero is None:
             return None
-        if [int(p) for p in model.parents] != [0, 0, 1, 2, 3, 4, 5]:
-            return None
-        data = model.createData()
-        q0 = np.zeros(6)
-        pin.forwardKinematics(model, data, q0)
-        pin.updateFramePlacements(model, data)
-        J = pin.computeJointJacobians(model, data, q0)
-        o = np.array([data.oMi[j].translation for j in range(1, 7)])
-        w = np.array(J[3:, :].T, dtype=np.float64)  # angular part of each column: the axes
-        if not np.allclose(np.linalg.norm(w, axis=1), 1.0, atol=GEOMETRY_TOL):
-            return None
+        data, o, w = zero
         tol = GEOMETRY_TOL
         if abs(float(w[0] @ w[1])) > tol or np.linalg.norm(np.cross(w[1], w[2])) > tol:
             return None
@@ -369,19 +380,10 @@ class OffsetWristIk:
     def from_model(cls, model: pin.Model, tool_frame_id: int) -> OffsetWristIk | None:
         """The solver of ``model`` (tool frame ``tool_frame_id``), or None if it does not fit
         (another structure, e.g. a spherical wrist)."""
-        if int(model.nq) != 6 or int(model.njoints) != 7:
+        zero = _zero_geometry(model)
+        if zero is None:
             return None
-        if [int(p) for p in model.parents] != [0, 0, 1, 2, 3, 4, 5]:
-            return None
-        data = model.createData()
-        q0 = np.zeros(6)
-        pin.forwardKinematics(model, data, q0)
-        pin.updateFramePlacements(model, data)
-        J = pin.computeJointJacobians(model, data, q0)
-        o = np.array([data.oMi[j].translation for j in range(1, 7)])
-        w = np.array(J[3:, :].T, dtype=np.float64)  # angular part of each column: the axes
-        if not np.allclose(np.linalg.norm(w, axis=1), 1.0, atol=GEOMETRY_TOL):
-            return None
+        data, o, w = zero
         tol = GEOMETRY_TOL
         if abs(float(w[0] @ w[1])) > tol:
             return None
