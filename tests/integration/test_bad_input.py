@@ -149,7 +149,10 @@ async def test_line_over_the_limit_closes_only_that_session(rig: Rig) -> None:
     rec = await rig.recorder()
     other = await rig.app("arm2")
     peer = await rig.raw_app("arm1")
-    queued = [peer.send("dwell", seconds=0.3) for _ in range(3)]
+    # The first dwell (1 s of wall time at the rig's 20x) outlasts any scheduling delay
+    # before the over-long line is read, so the other two are surely unreleased when the
+    # session closes (0.3 s, 15 ms of wall time, was a race on a loaded CI host).
+    queued = [peer.send("dwell", seconds=s) for s in (20.0, 0.3, 0.3)]
     for cid in queued:
         assert (await peer.reply(cid))["code"] == "OK"
     await rec.wait_for(is_event("started", "arm1", cmd=queued[0]))
