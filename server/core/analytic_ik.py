@@ -91,6 +91,16 @@ def _two_link(
     return q2, phi, np.repeat(reach[..., None], 2, axis=-1)  # (S, 2): as phi
 
 
+def _on_candidates(q: FloatArray, picks: FloatArray) -> FloatArray:
+    """``q`` (k, 6), rad, the running sum of folded steps, put back onto the picked solutions
+    ``picks`` (k, 6) shifted by the whole turns the sum found: the same angles up to rounding,
+    but a function of each sample's pose alone, not of the bits of the start the sum began
+    from (so a cyclic program's end configuration, and with it the next move's start and its
+    cached sweep, repeat exactly from its second round)."""
+    turns = np.round((q - picks) / TWO_PI)
+    return np.asarray(picks + TWO_PI * turns, dtype=np.float64)
+
+
 def follow_nearest(
     cand: FloatArray,
     exists: BoolArray,
@@ -117,7 +127,7 @@ def follow_nearest(
         dist = np.where(exists[1:], np.einsum("kbj,kbj->kb", D, D), np.inf)
         if bool((np.argmin(dist, axis=1) == b).all()):
             steps_arr = np.concatenate([d0[b][None, :], D[:, b]])
-            q = q_start + np.cumsum(steps_arr, axis=0)
+            q = _on_candidates(q_start + np.cumsum(steps_arr, axis=0), chain)
             ok = exists[:, b] & ((q >= q_lower - 1e-9) & (q <= q_upper + 1e-9)).all(axis=1)
             return q, ok
     choice = [b]
@@ -132,8 +142,8 @@ def follow_nearest(
             steps.append(D[i, b, b2])
             choice.append(b2)
             b = b2
-    q = q_start + np.cumsum(np.stack(steps), axis=0)
     idx = np.arange(k)
+    q = _on_candidates(q_start + np.cumsum(np.stack(steps), axis=0), cand[idx, choice])
     ok = exists[idx, choice] & ((q >= q_lower - 1e-9) & (q <= q_upper + 1e-9)).all(axis=1)
     return q, ok
 

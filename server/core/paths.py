@@ -301,10 +301,15 @@ class _LinearConfigAt(_ConfigAt):
         self.p0 = X0[:3, 3].copy()
         self.p1 = X1[:3, 3].copy()
         self.R0 = X0[:3, :3].copy()
+        self.R1 = X1[:3, :3].copy()
         self.w = pin.log3(self.R0.T @ X1[:3, :3])
 
     def pose(self, s: float) -> FloatArray:
         X = np.eye(4)
+        if s == 1.0:  # the target itself, not its rounded interpolation
+            X[:3, :3] = self.R1
+            X[:3, 3] = self.p1
+            return X
         X[:3, :3] = self.R0 @ pin.exp3(s * self.w)
         X[:3, 3] = self.p0 + s * (self.p1 - self.p0)
         return X
@@ -323,6 +328,10 @@ class _LinearConfigAt(_ConfigAt):
             a = (s * angle)[:, None, None]
             R = self.R0 @ (np.eye(3) + np.sin(a) * K + (1.0 - np.cos(a)) * (K @ K))
         p = self.p0 + s[:, None] * (self.p1 - self.p0)
+        end = s == 1.0  # the target itself: the end configuration a function of it alone
+        if end.any():
+            R[end] = self.R1
+            p[end] = self.p1
         return R, p
 
     def between_all(

@@ -15,7 +15,10 @@ from cospace.server.harness.table4 import run_table4
 @pytest.mark.uvloop_only
 async def test_table3_through_the_yaskawa_adapters_and_the_hses_emulator() -> None:
     cell = load_cell("paper_hses")
-    result = await demo_hses(cell, "allocation", 3.0)
+    # 2x real time: every stall of the one event loop (emulator, adapters, daemon, clients)
+    # costs its length times the speed in simulated time; at 3x beside the whole suite on two
+    # cores one run came out 1.16x the lockstep makespan
+    result = await demo_hses(cell, "allocation", 2.0)
     assert result["collisions"] == 0
     assert all(a["commands_failed"] == 0 for a in result["adapters"])
     # 16 application moves (Table 3 twice) plus the planner's own waiting-position and

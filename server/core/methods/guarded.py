@@ -322,7 +322,7 @@ class Guarded(Timed):
         if not rec.authorities or not math.isfinite(self.planner.feedback_age(rec, now)):
             return None
         p = self.planner
-        owners = np.unique(p.table.owner[sweep.elements[blocked]])
+        owners = intsets.unique(p.table.owner[sweep.elements[blocked]])
         for b in owners:
             other = p.arms[int(b)]
             if not self._leaving(other, sweep):
@@ -597,7 +597,9 @@ class Guarded(Timed):
 
     def _holders(self, arm: int, sweep: PathSweep) -> str:
         owner = self.planner.table.owner[sweep.elements]
-        names = [self.planner.arms[int(b)].name for b in np.unique(owner) if b not in (FREE, arm)]
+        names = [
+            self.planner.arms[int(b)].name for b in intsets.unique(owner) if b not in (FREE, arm)
+        ]
         return ", ".join(names) or "another arm"
 
     def authority_of(self, arm: int) -> _Authority | None:

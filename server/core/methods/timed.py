@@ -192,7 +192,7 @@ class Timed(Lookahead):
             return now
         owner = p.table.owner[elements]
         worst = now
-        for b in np.unique(owner[(owner >= 0) & (owner != rec.index)]):
+        for b in intsets.unique(owner[(owner >= 0) & (owner != rec.index)]):
             mine = elements[owner == b]
             worst = max(worst, float(np.max(self.free_times(p.arms[int(b)], mine, now))))
         return worst
@@ -232,7 +232,7 @@ class Timed(Lookahead):
         blocked_last = sweep.last_segment[blocked]
         free_at = np.empty(len(blocked_el))
         owner = table.owner[blocked_el]
-        for b in np.unique(owner):
+        for b in intsets.unique(owner):
             m = owner == b
             free_at[m] = self.free_times(p.arms[int(b)], blocked_el[m], now)
         t_all = float(np.max(free_at))

@@ -289,3 +289,38 @@ def test_ur_sweeps_occupy_what_damped_least_squares_gave(ur_cell: CellModel, arm
         same += int(diff.size == 0)
     assert compared >= 15
     assert same >= 0.75 * compared
+
+
+@pytest.mark.parametrize("method", ["allocation", "guarded"])
+def test_a_cyclic_program_repeats_its_sweeps_exactly_from_its_second_round(
+    paper_cell: CellModel, method: str
+) -> None:
+    """Back and forth between two tool poses: the closed-form end configuration is a function
+    of the target alone (not of the bits of the start the path began from), so from the second
+    round on every move starts where that move started before and its sweep is the cached one
+    (before, the end drifted in its last bits for ~75 rounds, and each of those admissions was
+    cold: ``bench latency``'s repeated-admission p99)."""
+    from cospace.protocol.commands import PtpMove
+    from cospace.server.core.methods import make_method
+    from cospace.server.core.planner import Planner
+    from cospace.server.harness import latency as L
+
+    cell = paper_cell
+    cell.clear_caches()
+    qa = L.start_configuration(cell, "arm1", L.A1)
+    targets = [L.tool_pose_mm_deg(*L.B1), L.tool_pose_mm_deg(*L.A1)]
+    p = Planner(cell, make_method(method))
+    p.feedback("arm1", qa, 0.0, seq=0)
+    p.feedback("arm2", L.start_configuration(cell, "arm2", L.P2), 0.0, seq=0)
+    sweeps = []
+    for i in range(8):
+        assert p.submit("arm1", PtpMove(f"m{i}", X_WT=targets[i % 2]), 1.0 + i)
+        sweeps.append(p.arm("arm1").inflight_sweep)
+        p.motion_done("arm1", f"m{i}", 1.5 + i)
+    # the end of every move to B is the same array of floats, whatever it started from
+    ends_b = [s.q[-1] for s in sweeps[0::2]]
+    assert all(np.array_equal(ends_b[0], e) for e in ends_b)
+    # and from the second round on (the first move began at the bench's own start), each move
+    # is the very sweep computed before
+    for i in range(3, 8):
+        assert sweeps[i] is sweeps[i - 2], i
