@@ -224,6 +224,11 @@ class DaemonCore:
         self._control_ids = itertools.count(1)
         self._fb_count: dict[str, int] = defaultdict(int)
         self._out: list[DaemonOutput] = []
+        self.urgent: Callable[[SendCommand | SendControl], None] | None = None
+        """Where releases and controls for the controllers go the moment they are decided
+        (the shell's socket writes), before the rest of the same call -- its events for
+        clients, its other actions -- is turned into bytes; None (pure use, tests): they are
+        returned with the other outputs, in the same order."""
         self._now = 0.0
         self.reservation_feed = ReservationFeed(self.arm_names, config.network.max_line_bytes)
         """The numbered ``reservations`` events of observers (``reservation_feed.py``)."""
@@ -996,8 +1001,13 @@ class DaemonCore:
         return self._take()
 
     def apply(self, actions: Iterable[Action]) -> None:
-        """Turn the planner's actions into outputs, in order."""
-        for act in actions:
+        """Turn the planner's actions into outputs: first what goes to the controllers
+        (releases, authorities, holds, stops, resumes, in their order), then the events for
+        clients (in theirs), so that no event's encoding delays a release or a hold
+        (:attr:`urgent`)."""
+        acts = list(actions)
+        given: list[tuple[Authorize, float]] = []
+        for act in acts:
             match act:
                 case Release():
                     self._note_release(act)
@@ -1008,9 +1018,7 @@ class DaemonCore:
                     self.audit(
                         "release", arm=act.arm, cmd=act.for_cmd, controller_cmd=act.command.id
                     )
-                    self._out.append(SendCommand(act.arm, act.command))
-                case Notify():
-                    self.publish(act.arm, act.event)
+                    self._emit(SendCommand(act.arm, act.command))
                 case Authorize():
                     request = m.SetMovementAuthority(
                         id=self._control_id("auth"),
@@ -1019,19 +1027,31 @@ class DaemonCore:
                         qLimit=act.q_limit,
                         ttl=max(act.expires - self._now, 1e-3),
                     )
-                    self._out.append(SendControl(act.arm, request))
-                    observers = self.observers_of(act.arm)
-                    if observers:
-                        given = AuthorityGiven(act.cmd_id, act.limit, act.q_limit, request.ttl)
-                        data = encode(event_to_wire(given, act.arm, self._now))
-                        for s in observers:
-                            self.send(s, data)
+                    self._emit(SendControl(act.arm, request))
+                    given.append((act, request.ttl))
                 case Hold():
                     self._control(act.arm, "hold", m.Pause(id=self._control_id("hold")), act.why)
                 case Stop():
                     self._control(act.arm, "stop", m.Stop(id=self._control_id("stop")), act.why)
                 case Resume():
                     self._control(act.arm, "resume", m.Resume(id=self._control_id("resume")), "")
+        for auth, ttl in given:
+            observers = self.observers_of(auth.arm)
+            if observers:
+                event = AuthorityGiven(auth.cmd_id, auth.limit, auth.q_limit, ttl)
+                data = encode(event_to_wire(event, auth.arm, self._now))
+                for s in observers:
+                    self.send(s, data)
+        for act in acts:
+            if isinstance(act, Notify):
+                self.publish(act.arm, act.event)
+
+    def _emit(self, out: SendCommand | SendControl) -> None:
+        """A release or control: to :attr:`urgent` at once when set, else with the outputs."""
+        if self.urgent is not None:
+            self.urgent(out)
+        else:
+            self._out.append(out)
 
     def _note_release(self, act: Release) -> None:
         """Count how long an application command waited for its own release."""
@@ -1058,7 +1078,7 @@ class DaemonCore:
     def _control(self, arm: str, kind: str, request: m.RequestBase, why: str) -> None:
         log.info("%s %s %s", kind, arm, why)
         self.audit(kind, arm=arm, reason=why)
-        self._out.append(SendControl(arm, request))
+        self._emit(SendControl(arm, request))
 
     def publish(self, arm: str, event: PlannerEvent) -> None:
         """A planner event to ``arm``'s application and to observers; ids of finished commands

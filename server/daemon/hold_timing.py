@@ -11,9 +11,9 @@ delays a hold by as much. Neither figure is a guess about the controller; the ce
 hold latency must cover them plus the link and the controller's own reaction.
 
 The shell calls :meth:`input` when it starts handling a controller read, a tick or a client's
-line, :meth:`pause_written` after writing a ``pause`` towards a controller, and :meth:`tick` at
-every tick; :meth:`summary` gives p50 / p99 / max. At most :data:`KEPT` samples of each are
-kept (the newest).
+line, :meth:`released` after writing a motion and :meth:`pause_written` after writing a
+``pause`` towards a controller, and :meth:`tick` at every tick; :meth:`summary` gives p50 /
+p99 / max. At most :data:`KEPT` samples of each are kept (the newest).
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ class HoldTiming:
         self._kind = "tick"
         self._t_input = clock()
         self._t_tick: float | None = None
+        self._released: set[str] = set()
         self.to_pause_s: dict[str, deque[float]] = {k: deque(maxlen=KEPT) for k in KINDS}
         """Per kind of input: wall s from its handling's start to a ``pause`` written, for a
         pause of a motion released earlier (the arm may be moving: the figure safety rests on)."""
@@ -53,6 +54,12 @@ class HoldTiming:
         """The shell starts handling an input of ``kind`` (one of :data:`KINDS`)."""
         self._kind = kind
         self._t_input = self._clock()
+        self._released.clear()
+
+    def released(self, arm: str) -> None:
+        """A motion of ``arm`` was handed to its controller's socket during the current
+        input (a ``pause`` of ``arm`` after it in the same input goes with its release)."""
+        self._released.add(arm)
 
     def tick(self) -> None:
         """A planner tick starts (also an input of kind ``tick``)."""
@@ -62,11 +69,14 @@ class HoldTiming:
         self._t_tick = now
         self._kind = "tick"
         self._t_input = now
+        self._released.clear()
 
-    def pause_written(self, *, at_release: bool = False) -> None:
-        """A ``pause`` was handed to a controller's socket during the current input;
-        ``at_release``: together with the release of the motion it holds."""
+    def pause_written(self, arm: str) -> None:
+        """A ``pause`` of ``arm`` was handed to its controller's socket during the current
+        input: counted with its release when ``arm``'s motion was released in this input too
+        (:meth:`released`), else as a pause of a motion released earlier."""
         dt = self._clock() - self._t_input
+        at_release = arm in self._released
         (self.at_release_s if at_release else self.to_pause_s[self._kind]).append(dt)
 
     def summary(self) -> dict[str, Any]:

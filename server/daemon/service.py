@@ -166,6 +166,7 @@ class PlannerDaemon:
         """Open client connections by session number."""
         self.hold_timing = HoldTiming()
         """The daemon's share of a hold, measured (input handled → ``pause`` written)."""
+        self.core.urgent = self.send_now
         self.observer_lines = ObserverQueue()
         """Observers' lines, handed to the core a bounded slice per loop turn (motion first)."""
         self.lingering = 0
@@ -333,6 +334,18 @@ class PlannerDaemon:
         log.info("cospace stopped")
 
     # ----------------------------------------------------------------- outputs
+    def send_now(self, out: SendCommand | SendControl) -> None:
+        """Write a release or a control to its controller's link (the core's
+        :attr:`~cospace.server.daemon.daemon_core.DaemonCore.urgent`: called the moment the
+        core decides it, before the events of the same call are encoded)."""
+        if isinstance(out, SendCommand):
+            self.links[out.arm].send_command(out.command)
+            self.hold_timing.released(out.arm)
+            return
+        self.links[out.arm].send_control(out.request)
+        if isinstance(out.request, m.Pause):
+            self.hold_timing.pause_written(out.arm)
+
     def carry_out(self, outputs: Iterable[DaemonOutput]) -> None:
         """Do what the core returned: motion first, then the rest in order.
 
@@ -345,17 +358,9 @@ class PlannerDaemon:
           :class:`CloseClient` and before any journal record that says they were sent.
         """
         outs = list(outputs)
-        released = {out.arm for out in outs if isinstance(out, SendCommand)}
         for out in outs:
-            match out:
-                case SendCommand():
-                    self.links[out.arm].send_command(out.command)
-                case SendControl():
-                    self.links[out.arm].send_control(out.request)
-                    if isinstance(out.request, m.Pause):
-                        self.hold_timing.pause_written(at_release=out.arm in released)
-                case _:
-                    pass
+            if isinstance(out, SendCommand | SendControl):
+                self.send_now(out)
         pending: dict[int, list[bytes]] = {}
 
         def flush() -> None:

@@ -7,8 +7,14 @@ from __future__ import annotations
 from typing import Any
 
 from cospace.protocol.commands import Dwell
-from cospace.server.daemon.outputs import JournalEnded, SendCommand, SendTo
+from cospace.protocol.planner_events import Held
+from cospace.robots.cell import CellConfig
+from cospace.server.core.actions import Hold, Notify
+from cospace.server.core.cell_model import CellModel
+from cospace.server.daemon.hold_timing import HoldTiming
+from cospace.server.daemon.outputs import JournalEnded, SendCommand, SendControl, SendTo
 from cospace.server.daemon.service import PlannerDaemon
+from tests.server.daemon.conftest import make_rig
 
 
 class _Log:
@@ -46,6 +52,7 @@ def test_commands_first_one_write_per_client_bytes_before_the_journal() -> None:
     d.links = {"arm1": _Link(log)}  # type: ignore[dict-item]
     d.connections = {1: _Conn(log, 1), 2: _Conn(log, 2)}  # type: ignore[dict-item]
     d.journal = _Journal(log)  # type: ignore[assignment]
+    d.hold_timing = HoldTiming()
     d.carry_out(
         [
             SendTo(1, b"ok\n"),
@@ -62,3 +69,31 @@ def test_commands_first_one_write_per_client_bytes_before_the_journal() -> None:
         ("write", (2, b"obs\n")),
         ("journal", "c1"),
     ]
+
+
+def test_the_core_hands_a_hold_to_the_shell_before_it_encodes_the_events_of_the_call(
+    paper_config: CellConfig, paper_model: CellModel
+) -> None:
+    """``DaemonCore.urgent``: a hold (or release) of a call is written before any event of the
+    same call is turned into bytes, even an event the planner listed before it; without the
+    sink, the outputs list it first."""
+    rig = make_rig(paper_config, paper_model, audit=False)
+    session, reply = rig.hello()  # arm1's application: the events below are for it
+    assert reply.code == "OK"
+    acts = [
+        Notify("arm1", Held("c1", "test")),
+        Hold("arm1", "test"),
+        Notify("arm1", Held("c1", "x")),
+    ]
+    before = len(rig.core._out)
+    sent: list[tuple[str, int]] = []
+    rig.core.urgent = lambda out: sent.append((type(out).__name__, len(rig.core._out)))
+    rig.core.apply(acts)
+    assert sent == [("SendControl", before)]  # nothing of this call encoded yet
+    events = [o for o in rig.core._out[before:] if isinstance(o, SendTo)]
+    assert len(events) == 2 and all(o.session == session for o in events)
+    rig.core.urgent = None
+    rig.core._out.clear()
+    rig.core.apply(acts)
+    kinds = [type(o).__name__ for o in rig.core._out if isinstance(o, SendControl | SendTo)]
+    assert kinds == ["SendControl", "SendTo", "SendTo"]

@@ -34,17 +34,23 @@ def test_input_to_pause_by_kind_and_the_tick_intervals() -> None:
     c.t += 0.010
     h.tick()  # an input of kind "tick" starts here
     c.t += 0.0004
-    h.pause_written()
+    h.pause_written("arm1")
     c.t += 0.030  # a stalled loop: the next tick 30 ms after the last
     h.tick()
     h.input("report")
+    h.released("arm2")  # a motion of another arm released in this input
     c.t += 0.002
-    h.pause_written()
+    h.pause_written("arm1")
+    h.released("arm1")
+    h.input("report")  # a new input: what was released before is not "at release"
+    c.t += 0.001
+    h.pause_written("arm1")
     h.input("report")
+    h.released("arm1")
     c.t += 0.004
-    h.pause_written(at_release=True)
+    h.pause_written("arm1")  # released and held in the same input
     s = h.summary()
-    assert s["pauses"] == {"report": 1, "tick": 1, "client": 0, "at_release": 1}
+    assert s["pauses"] == {"report": 2, "tick": 1, "client": 0, "at_release": 1}
     assert s["input_to_pause_us"]["tick"]["max"] == 400.0
     assert s["input_to_pause_us"]["report"]["max"] == 2000.0
     assert "client" not in s["input_to_pause_us"]
