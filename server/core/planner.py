@@ -260,7 +260,29 @@ class Planner:
         seq: int | None = None,
         t_controller: float | None = None,
     ) -> list[Action]:
-        """Joint angles ``q`` (rad) reported by ``arm``'s controller, received at ``now``.
+        """Joint angles ``q`` (rad) reported by ``arm``'s controller, received at ``now``:
+        :meth:`feedback_update` and, when it says so, :meth:`release_heads` (the same actions
+        in the same order as one dispatch)."""
+        out, due = self.feedback_update(arm, q, now, seq, t_controller)
+        if due:
+            out.extend(self.release_heads(now))
+        return out
+
+    def feedback_update(
+        self,
+        arm: str,
+        q: FloatArray,
+        now: float,
+        seq: int | None = None,
+        t_controller: float | None = None,
+    ) -> tuple[list[Action], bool]:
+        """The first part of :meth:`feedback`: the report taken in, the arm's progress, and
+        the method's update (authorities extended and renewed, holds, resumes); returns its
+        actions and whether :meth:`release_heads` is due now.  A shell that writes a hold the
+        moment it has it calls the two apart, so the release of other arms' waiting heads
+        does not delay it; decisions are those of :meth:`feedback`.
+
+        Joint angles ``q`` (rad) reported by ``arm``'s controller, received at ``now``.
 
         ``t_controller``: the controller's time (s) of the measurement (``reportFeedback``'s
         ``t``).  With it, the report's age is measured (:meth:`feedback_age`; round trips from
@@ -280,16 +302,16 @@ class Planner:
         qa = np.asarray(q, dtype=np.float64)
         out: list[Action] = []
         if qa.shape != (self.cell.arms[rec.index].kin.nq,) or not np.isfinite(qa).all():
-            return out  # malformed report: ignored, never used to free anything
+            return out, False  # malformed report: ignored, never used to free anything
         if seq is not None:
             if rec.done_seq is not None and seq <= rec.done_seq:
                 # measured before the last completion: the link is alive, the position is old
                 rec.t_feedback = now
                 if rec.stale and not rec.frozen:
                     out.extend(self._resume(rec, now))
-                return out
+                return out, False
             if rec.last_seq is not None and seq <= rec.last_seq:
-                return out  # duplicate or out of order: already superseded
+                return out, False  # duplicate or out of order: already superseded
             rec.last_seq = seq
         rec.t_feedback = now
         if t_controller is not None:
@@ -297,7 +319,7 @@ class Planner:
         unchanged = rec.q_report is not None and _same_q(qa, rec.q_report)
         if rec.frozen:
             if unchanged:
-                return out  # the frozen value again: no information
+                return out, False  # the frozen value again: no information
             rec.frozen = False
         if rec.stale:
             out.extend(self._resume(rec, now, dispatch=False))
@@ -312,8 +334,8 @@ class Planner:
             out.extend(self._progress(rec, qa))
         else:
             out.extend(self._check_standing(rec, qa))
-        out.extend(self._dispatch(now))
-        return out
+        self.method.on_update(now, out)  # the first part of _dispatch
+        return out, True
 
     def _stamped(self, rec: ArmRecord, t_controller: float, now: float) -> list[Action]:
         """A used report measured at controller time ``t_controller``, arrived at ``now``."""
@@ -863,6 +885,15 @@ class Planner:
         """Release what may be released now, arm by arm in order of their head's arrival."""
         out: list[Action] = []
         self.method.on_update(now, out)
+        out.extend(self.release_heads(now))
+        return out
+
+    def release_heads(self, now: float) -> list[Action]:
+        """The second part of a dispatch, after the method's update (its authorities and
+        holds): every waiting head that may be released now, arm by arm in order of arrival;
+        deadlock resolution; returns of displaced arms.  Called by :meth:`_dispatch`, and by
+        a caller of :meth:`feedback_update` when it says a dispatch is due."""
+        out: list[Action] = []
         cell_holds = self._cell_holds()
         progressed = True
         while progressed:

@@ -940,9 +940,14 @@ class DaemonCore:
                 for s in observers:
                     self.send(s, data)
         if planner_seq is not None:
-            self.apply(
-                self.planner.feedback(arm, q, now, seq=planner_seq, t_controller=t_controller)
+            # in two parts: a hold the update decides is written (``urgent``) before the
+            # waiting heads of other arms are tried
+            acts, due = self.planner.feedback_update(
+                arm, q, now, seq=planner_seq, t_controller=t_controller
             )
+            self.apply(acts)
+            if due:
+                self.apply(self.planner.release_heads(now))
         return self._take()
 
     def clock_round_trip(
