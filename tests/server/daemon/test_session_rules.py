@@ -571,3 +571,20 @@ def test_an_arm_paused_by_an_application_that_leaves_stays_paused_with_a_clear_s
     assert [o.request.op for o in out if isinstance(o, Forward)] == ["resume"]  # type: ignore[attr-defined]
     assert not rig.core.planner.arm("arm1").paused
     assert events(out, obs, "resumed")
+
+
+def test_a_report_that_makes_a_waiting_command_releasable_releases_it_at_once(rig: Rig) -> None:
+    """The daemon core calls the planner's feedback in two parts (``feedback_update``, then
+    ``release_heads``): the second still comes in the same call, so a command waiting for
+    its arm's position goes out with the report that gives it, not a tick later."""
+    rig.link_up("arm2", HOME)
+    rig.link_up("arm1")  # no position yet
+    rig.tick(0.01)
+    s, _ = rig.hello()
+    out = rig.send(s, id="move-1", **MOVE)
+    assert reply_to(out, s, "move-1").rc == ReturnId.OK
+    assert not [o for o in out if isinstance(o, SendCommand)]
+    before = len(rig.outputs)
+    rig.feedback("arm1", HOME)
+    released = [o for o in rig.outputs[before:] if isinstance(o, SendCommand)]
+    assert [o.arm for o in released] == ["arm1"]
