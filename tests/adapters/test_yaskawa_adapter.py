@@ -39,6 +39,20 @@ async def test_a_joint_move_is_a_pulse_move_done_at_the_target(rig: Rig) -> None
     await peer.close()
 
 
+async def _at_rest(rig: Rig, arm: str, timeout_s: float = 10.0) -> float:
+    """Joint 1 of ``arm`` (rad) once two readings 0.2 s of wall time apart agree."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    last = rig.emulator.sim.q(arm)[0]
+    while True:
+        await asyncio.sleep(0.2)
+        q = rig.emulator.sim.q(arm)[0]
+        if q == last:
+            return float(q)
+        assert loop.time() < deadline, f"{arm} still moving {timeout_s} s after the pause"
+        last = q
+
+
 def ended(msg: dict[str, object]) -> bool:
     return msg.get("op") in ("reportDone", "reportFailed")
 
@@ -77,8 +91,10 @@ async def test_pause_holds_resume_continues_stop_ends_with_failed(rig: Rig) -> N
     queued = await peer.request("movePTPJointAbs", jointPoints=joint_target(0.0))
     await asyncio.sleep(0.4)  # past the command overhead: moving
     assert (await peer.request("pause"))["rc"] == 0
-    await asyncio.sleep(0.5)  # the ramp-only stop takes accel_time_s = 1 s of sim time
-    q_held = rig.emulator.sim.q("arm1")[0]
+    # the ramp-only stop takes accel_time_s = 1 s of sim time; on a loaded host the hold can
+    # reach the emulator late (yrcom retries a UDP request whose answer is missing), so wait
+    # for the arm to be at rest rather than a fixed time
+    q_held = await _at_rest(rig, "arm1")
     await asyncio.sleep(0.3)
     assert rig.emulator.sim.q("arm1")[0] == q_held and TOOL_DOWN_HOME[0] < q_held < target[0]
     assert not any(ended(msg) for msg in peer.seen)
@@ -248,8 +264,7 @@ async def test_pause_resume_and_stop_through_a_lossy_network() -> None:
         first = await peer.request("movePTPJointAbs", jointPoints=target)
         await asyncio.sleep(0.35)
         assert (await peer.request("pause"))["rc"] == 0
-        await asyncio.sleep(0.6)
-        q_held = r.emulator.sim.q("arm1")[0]
+        q_held = await _at_rest(r, "arm1")
         assert q_held < target[0] - 0.05 and not any(ended(msg) for msg in peer.seen)
         assert (await peer.request("resume"))["rc"] == 0
         done = await peer.until(ended)
