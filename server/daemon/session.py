@@ -43,6 +43,8 @@ too many requests before hello) goes on reading and dropping input, so that the 
 the client instead of a reset: 1 s lets a client finish a write of a few MB on loopback."""
 LINGER_BYTES = 16 << 20
 """Bytes a lingering session drops at most (16 MiB) before it closes anyway."""
+LINGER_CLOSE_S = 1.0
+"""Wall seconds a lingering close waits for its transport to close (a reset peer: at once)."""
 MAX_LINGERING = 32
 """Sessions lingering at once, at most (beyond it they close at once): each holds an fd for up
 to LINGER_S outside the budgets of :mod:`cospace.server.daemon.admission`."""
@@ -132,6 +134,12 @@ class ClientConnection:
         finally:
             self.daemon.lingering -= 1
             self.writer.close()
+            # take the transport's closing exception (a peer that reset while its input was
+            # dropped): asyncio keeps it on the stream protocol's "closed" future, and reports
+            # it as never retrieved if nobody waits for the close (seen in CI, plain asyncio)
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(LINGER_CLOSE_S):
+                    await self.writer.wait_closed()
 
     async def _discard_input(self) -> None:
         n = 0
