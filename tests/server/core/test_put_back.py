@@ -3,6 +3,8 @@ commanded pose, its events, no marker or dwell at a displaced pose, via points."
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -12,7 +14,7 @@ from cospace.robots.frames import tool_pose_mm_deg
 from cospace.server.core.actions import Action, Release
 from cospace.server.core.cell_model import CellModel
 from cospace.server.core.methods import Allocation, make_method
-from cospace.server.core.paths import PathError
+from cospace.server.core.paths import PathError, PathSweep
 from cospace.server.core.planner import Planner
 from cospace.server.core.put_back import displaced
 from tests.server.core.conftest import q_at
@@ -40,6 +42,22 @@ def parked(cell: CellModel, method: str = "allocation") -> tuple[Planner, IdealC
     ic.run(t_max=20.0)
     ic.submit("arm1", move("a", C12))
     return p, ic
+
+
+def on_return_release(ic: IdealCell, p: Planner, seen: Callable[[str, PathSweep], None]) -> None:
+    """Call ``seen(arm, sweep)`` for every return the planner releases, as it is released
+    (before the ideal controller carries out the actions)."""
+    handle = ic._handle
+
+    def check(acts: list[Action]) -> None:
+        for a in acts:
+            if isinstance(a, Release) and ":return:" in a.command.id:
+                sw = p.arm(a.arm).inflight_sweep
+                assert sw is not None
+                seen(a.arm, sw)
+        handle(acts)
+
+    ic._handle = check  # type: ignore[method-assign]
 
 
 def run_until(ic: IdealCell, done: object, t_max: float) -> None:
@@ -112,17 +130,9 @@ def test_every_method_that_steps_aside_returns_with_its_whole_sweep_reserved(  #
 ) -> None:
     p, ic = parked(paper_cell, method)
     seen: list[bool] = []
-    handle = ic._handle
-
-    def check(acts: list[Action]) -> None:
-        for a in acts:
-            if isinstance(a, Release) and ":return:" in a.command.id:
-                sw = p.arm(a.arm).inflight_sweep
-                assert sw is not None
-                seen.append(bool(np.isin(sw.elements, p.reservation(a.arm)).all()))
-        handle(acts)
-
-    ic._handle = check  # type: ignore[method-assign]
+    on_return_release(
+        ic, p, lambda arm, sw: seen.append(bool(np.isin(sw.elements, p.reservation(arm)).all()))
+    )
     run_until(ic, lambda: "a" in ic.completed["arm1"], 60.0)
     ic.submit("arm1", move("a2", C14))
     ic.run(t_max=ic.now + 60.0)
@@ -299,17 +309,7 @@ def test_a_tool_line_step_aside_is_retraced_when_no_joint_line_leads_back(  # ty
     run_until(ic, lambda: "a" in ic.completed["arm1"], 60.0)
     ic.submit("arm1", move("a2", C14))
     models: list[str] = []
-    handle = ic._handle
-
-    def check(acts: list[Action]) -> None:
-        for a in acts:
-            if isinstance(a, Release) and ":return:" in a.command.id:
-                sw = p.arm(a.arm).inflight_sweep
-                assert sw is not None
-                models.append(sw.model)
-        handle(acts)
-
-    ic._handle = check  # type: ignore[method-assign]
+    on_return_release(ic, p, lambda arm, sw: models.append(sw.model))
     ic.run(t_max=ic.now + 60.0)
     assert models == ["linear"], "one return, back along the step-aside's tool line"
     assert [e for e in ic.notices("arm2") if isinstance(e, Returned)]
