@@ -97,3 +97,27 @@ def test_the_core_hands_a_hold_to_the_shell_before_it_encodes_the_events_of_the_
     rig.core.apply(acts)
     kinds = [type(o).__name__ for o in rig.core._out if isinstance(o, SendControl | SendTo)]
     assert kinds == ["SendControl", "SendTo", "SendTo"]
+
+
+def test_a_release_handed_to_the_shell_at_once_is_already_in_the_journal(
+    paper_config: CellConfig, paper_model: CellModel
+) -> None:
+    """With ``DaemonCore.urgent`` a release reaches the socket during the core's call; the
+    journal's release record is still written before it (a crash in between reports the
+    command as released, never a command sent but recorded as queued)."""
+    rig = make_rig(paper_config, paper_model, audit=False)
+    rig.link_up("arm1", [0.0] * 6)
+    rig.link_up("arm2", [0.0] * 6)
+    rig.tick(0.01)
+    session, _ = rig.hello()
+    recorded: list[bool] = []
+
+    def sink(out: SendCommand | SendControl) -> None:
+        if isinstance(out, SendCommand):
+            recorded.append(any(k == "rel" for k, _ in rig.journal.records))
+
+    rig.core.urgent = sink
+    move = {"op": "movePTPJointAbs", "jointPoints": [0.2, 0.0, 0.0, 0.0, 0.0, 0.0]}
+    out = rig.send(session, id="m1", **move)
+    assert recorded == [True]
+    assert not [o for o in out if isinstance(o, SendCommand)]  # it went to the sink instead
