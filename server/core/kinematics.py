@@ -264,11 +264,12 @@ class ArmKinematics:
 
     # ----------------------------------------------------------------- inverse
     def ik_nearest(
-        self, R_WT: FloatArray, p_WT: FloatArray, near: FloatArray
+        self, R_WT: FloatArray, p_WT: FloatArray, near: FloatArray, limits: bool = True
     ) -> tuple[FloatArray, npt.NDArray[np.bool_]] | None:
         """Closed-form IK of tool poses ``R_WT`` (k, 3, 3), ``p_WT`` (k, 3) in W (m): per pose
         the solution nearest ``near[i]`` (joint-wise whole turns folded towards it).  Returns
-        ``(q, ok)`` (``ok``: exists and within the limits), or None without a closed form."""
+        ``(q, ok)`` (``ok``: exists, and within the limits unless ``limits`` is False), or None
+        without a closed form."""
         cf = self.closed_form
         if cf is None:
             return None
@@ -282,9 +283,9 @@ class ArmKinematics:
         b = np.argmin(dist, axis=1)
         idx = np.arange(len(near))
         q = near + d[idx, b]
-        ok = exists[idx, b] & np.all(
-            (q >= self.q_lower - 1e-9) & (q <= self.q_upper + 1e-9), axis=1
-        )
+        ok = exists[idx, b]
+        if limits:
+            ok &= np.all((q >= self.q_lower - 1e-9) & (q <= self.q_upper + 1e-9), axis=1)
         return q, ok
 
     def ik_follow(

@@ -53,6 +53,16 @@ SINGULAR_DET = 1e-9
 """``|det J|`` (6-joint arms; tool-frame Jacobian, m and rad) below which a sample is taken as
 singular and belongs to no IK branch.  Zero configurations are exactly singular (0.0); typical
 working configurations of the paper's arms are around 1e-2."""
+LIMIT_WATCH = math.radians(2.0)
+"""A segment with a joint sampled closer than this (rad) to its limit is checked between its
+samples (:func:`_check_limits_between`): a line's joint curve can bend past a limit and back
+between two 25 mm samples that both lie inside it, and the controller, which solves every
+sampling period, then cannot follow the line (paper verify seeds 308, 2254, ...: 0.01 deg)."""
+LIMIT_TOLERANCE = 1e-6
+"""A joint may pass its limit by this much (rad, 0.00006 deg) on the solved line: far less than
+the 1 µm of tool error the emulated controller's line tracking allows at any lever arm."""
+LIMIT_SUBSAMPLES = 16
+"""Sub-samples per watched segment (1.6 mm apart on a 25 mm segment)."""
 TARGET_POSITION_TOL = 0.001
 """A ``q_target`` given with a linear target pose must put the tool within 1 mm of it ..."""
 TARGET_ROTATION_TOL = math.radians(0.5)
@@ -406,6 +416,73 @@ def _checked_q_target(kin: ArmKinematics, q_target: FloatArray, X_target: FloatA
     return qt
 
 
+def _limit_excess(q: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """How far (rad) each joint of the samples ``q`` (r, m, nq) of ``r`` segments, ``m`` equally
+    spaced samples each, goes past its limit (negative: the margin left), with the extremum
+    between neighbouring samples estimated by the parabola through three of them."""
+    margin = np.minimum(q - lo, hi - q)  # (r, m, nq)
+    excess = -margin
+    a, b, c = margin[:, :-2], margin[:, 1:-1], margin[:, 2:]
+    curv = a - 2.0 * b + c
+    dip = (b <= a) & (b <= c) & (curv > 0.0)  # a local minimum of the margin
+    vertex = b - (c - a) ** 2 / (8.0 * np.where(dip, curv, 1.0))
+    excess[:, 1:-1] = np.maximum(excess[:, 1:-1], np.where(dip, -vertex, -np.inf))
+    out: FloatArray = excess
+    return out
+
+
+def _check_limits_between(
+    kin: ArmKinematics, cfg: _LinearConfigAt, q: FloatArray, s: FloatArray
+) -> None:
+    """Refuse a sampled straight tool line whose joints pass a limit between samples.
+
+    Only segments with a joint sampled within LIMIT_WATCH of a limit are looked at: each is cut
+    into LIMIT_SUBSAMPLES pieces, solved in closed form nearest the interpolation of its ends
+    (by damped least squares for an arm without a closed form), and the joint curves' extrema
+    between sub-samples are estimated by parabolas.  The controller solves the line every
+    sampling period, so a line that leaves the limits anywhere is one it cannot follow.
+    """
+    lo, hi = kin.q_lower, kin.q_upper
+    margin = np.minimum(q - lo, hi - q)
+    seg = np.flatnonzero((np.minimum(margin[:-1], margin[1:]) < LIMIT_WATCH).any(axis=1))
+    if seg.size == 0:
+        return
+    n = LIMIT_SUBSAMPLES
+    qa, qb = q[seg], q[seg + 1]
+    frac = np.arange(n + 1) / n
+    sm = (s[seg, None] + frac * (s[seg + 1] - s[seg])[:, None]).ravel()
+    near = (qa[:, None, :] + frac[None, :, None] * (qb - qa)[:, None, :]).reshape(-1, kin.nq)
+    R, p = cfg.poses(sm)
+    # the segment ends solved again too: a damped least squares sample is clamped to the limits
+    got = kin.ik_nearest(R, p, near, limits=False)
+    if got is None:  # no closed form: damped least squares inside each segment
+        inner = np.tile(frac, len(seg))
+        qm = near.copy()
+        for i in np.flatnonzero((inner > 0.0) & (inner < 1.0)).tolist():
+            qm[i] = cfg(float(sm[i]), near[i])
+    else:
+        qm, exists = got
+        if not bool(exists.all()):
+            i = int(np.flatnonzero(~exists)[0])
+            raise PathError(
+                f"unreachable at s = {sm[i]:.2f}: the straight tool line leaves the arm's "
+                "reach between samples"
+            )
+    rows = qm.reshape(len(seg), n + 1, kin.nq)
+    excess = _limit_excess(rows, lo, hi)
+    worst = np.unravel_index(int(np.argmax(excess)), excess.shape)
+    if excess[worst] <= LIMIT_TOLERANCE:
+        return
+    r, k, j = (int(x) for x in worst)
+    s_at = float(s[seg[r]] + k / n * (s[seg[r] + 1] - s[seg[r]]))
+    side = hi[j] if rows[r, k, j] > 0.5 * (lo[j] + hi[j]) else lo[j]
+    raise PathError(
+        f"the straight tool line passes joint {j + 1}'s limit ({math.degrees(float(side)):+.2f}"
+        f" deg) by {math.degrees(float(excess[worst])):.3f} deg near s = {s_at:.2f}: the "
+        "controller cannot follow it"
+    )
+
+
 def _check_one_branch(kin: ArmKinematics, det: FloatArray, s: FloatArray) -> None:
     """Refuse a sampled straight tool line whose samples lie on different IK branches.
 
@@ -463,6 +540,7 @@ def sweep_linear(
         if qt is not None:
             q_list[-1] = qt
         q, s_arr, centres, tool, det = refiner.run(np.stack(q_list), s_all)
+    _check_limits_between(kin, cfg, q, s_arr)
     _check_one_branch(kin, det, s_arr)
     return sweep_samples(kin, grid, q, s_arr, "linear", length, centres, tool, refiner.chord)
 

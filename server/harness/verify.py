@@ -239,13 +239,19 @@ class ScenarioGenerator:
                     got = self.valid_target(rng, a.index, rng.random() < COMMON_BIAS, q_prev)
                     if got is None:
                         continue
-                    X, q = got
+                    X = got[0]
                     try:
-                        cell.sweep(a.index, q_prev, X_target=X)
+                        sweep = cell.sweep(a.index, q_prev, X_target=X)
                     except PathError:
                         continue
+                    # where the arm really ends: the line's own last sample, which can lie
+                    # whole turns of a joint away from the IK solution valid_target found, so
+                    # that the next line is judged from the configuration it starts in
+                    q_end = sweep.q[-1]
+                    if cell.ews_violation(a.index, a.kin.sphere_centres(q_end)) is not None:
+                        continue
                     cmd = PtpMove(cid, X_WT=X, label=f"P{k}")
-                    q_prev = q
+                    q_prev = q_end
                 steps.append(ProgramStep(cmd))
             programs[a.name] = steps
             starts[a.name] = float(rng.uniform(0.0, 2.0))

@@ -6,11 +6,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from cospace.protocol.commands import PtpMove
 from cospace.robots.cell import load_cell
 from cospace.server.cli import main
+from cospace.server.harness.lockstep_run import ProgramStep
 from cospace.server.harness.verify import ScenarioGenerator, VerifyReport, verify_random
+
+from ..core.test_limits_between import SEED_308
 
 CELLS = Path(__file__).resolve().parents[3] / "deploy" / "cells"
 
@@ -149,13 +154,44 @@ def test_worker_processes_give_the_totals_of_one_process(paper_cell) -> None:  #
     assert a["failure_seeds"] == b["failure_seeds"]
 
 
-def test_failed_commands_are_counted_by_code_with_their_seeds(paper_cell) -> None:  # type: ignore[no-untyped-def]
-    """Seed 251297 under guarded: one target refused by the validation rule (no joint solution
-    along the modelled line) — counted as ``unreachable``, apart from deadlocks and stops."""
-    rep = verify_random(paper_cell.config, 1, 251297, method="guarded", cell=paper_cell)
+def test_failed_commands_are_counted_by_code_with_their_seeds(  # type: ignore[no-untyped-def]
+    paper_cell, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A target the path model refuses at release (joint 4 passes its limit along the line,
+    the line of paper seed 308 before the generator learnt to refuse it) is counted as
+    ``unreachable``, apart from deadlocks and controller failures, with its seed."""
+    q0, X_BT = (np.array(v) for v in SEED_308)
+    arm2 = paper_cell.arms[paper_cell.arm_index("arm2")]
+    programs = {"arm1": [], "arm2": [ProgramStep(PtpMove("arm2-0", X_WT=arm2.kin.X_WB @ X_BT))]}
+    q_start = {"arm1": paper_cell.arms[0].home_q.copy(), "arm2": q0}
+    monkeypatch.setattr(
+        ScenarioGenerator,
+        "scenario",
+        lambda self, seed: (programs, q_start, {"arm1": 0.0, "arm2": 0.0}),
+    )
+    rep = verify_random(paper_cell.config, 1, 308, method="guarded", cell=paper_cell)
     assert rep.failed_commands == 1 == sum(rep.failed_by_code.values())
     assert rep.failed_by_code == {"unreachable": 1}
-    assert rep.failed_seeds == [251297] and rep.strays == 0
+    assert rep.failed_seeds == [308] and rep.strays == 0
+
+
+@pytest.mark.parametrize(("seed", "arm"), [(2876, "arm1"), (1053, "arm2"), (91, "arm2")])
+def test_each_generated_line_is_valid_from_where_the_line_before_ends(  # type: ignore[no-untyped-def]
+    paper_cell, seed: int, arm: str
+) -> None:
+    """The generator judges each line from the configuration the arm ends the line before in
+    (its last sample), not from an IK solution of that target: those seeds' lines were
+    generated valid from an IK solution a whole turn of joint 6 (or a wrist flip) away from
+    where the arm stood, and failed as ``unreachable``."""
+    programs, q_start, _ = ScenarioGenerator(paper_cell).scenario(seed)
+    index = paper_cell.arm_index(arm)
+    q = q_start[arm]
+    moves = 0
+    for step in programs[arm]:
+        if isinstance(step.command, PtpMove):
+            q = paper_cell.sweep(index, q, X_target=step.command.X_WT).q[-1]  # never raises
+            moves += 1
+    assert moves >= 2
 
 
 @pytest.mark.parametrize("seed", [37, 251394])
