@@ -972,10 +972,20 @@ class Planner:
     def _try_return(
         self, rec: ArmRecord, for_cmd: str | None, out: list[Action], now: float
     ) -> bool:
-        """Release ``rec``'s return to its put pose if its whole line is free and it would not
-        stand on a waiting arm's way (:func:`~cospace.server.core.put_back.yields_to_waiters`);
+        """Release ``rec``'s return to its put pose if its whole line is free, it would not
+        stand on a waiting arm's way (:func:`~cospace.server.core.put_back.yields_to_waiters`)
+        and the method does not keep it aside between two moves (:meth:`Method.keeps_aside`);
         ``for_cmd``: the queued command it serves (a marker, gripper command or dwell), None
         for an arm with nothing queued.  Otherwise a served command waits (``Waiting``)."""
+        if self.method.keeps_aside(rec.index):
+            if for_cmd is not None:
+                if rec.state != "WAIT":
+                    self._set_state(rec, "blocked", out, now)
+                if not rec.head_waiting_reported:
+                    rec.head_waiting_reported = True
+                    why = "stepping aside in two moves: the second comes before the return"
+                    out.append(Notify(rec.name, Waiting(for_cmd, why, ())))
+            return False
         sweep, blockers, exists = put_back.return_leg(self, rec)
         if not exists:
             # no way back (every line leaves the workspace): the arm keeps this pose as its own

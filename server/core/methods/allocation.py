@@ -336,6 +336,14 @@ class Allocation(Method):
         p.release_step_aside(p.arms[plan.arm], plan.move, plan.sweep, out, now)
         return True
 
+    def keeps_aside(self, arm: int) -> bool:
+        """True while ``arm`` has made the first move of a two-move step-aside and another arm
+        still waits: the second move comes at the next step-aside, not the return first
+        (paper seed 1040 made the same first move six times, returning between, and failed)."""
+        if self._search is None or arm not in self._search.next_move:
+            return False
+        return any(r.state == "WAIT" and r.index != arm for r in self.planner.arms)
+
 
 def _find_cycle(graph: dict[int, tuple[int, ...]]) -> list[int] | None:
     """A cycle of the wait-for graph as a list of arms (each waits on the next), or None."""

@@ -87,3 +87,9 @@ class Method:
     def resolve(self, now: float, out: list[Action]) -> bool:
         """Called when nothing more can be released: break deadlocks; True if it released."""
         return False
+
+    def keeps_aside(self, arm: int) -> bool:
+        """True while displaced ``arm`` stands where the method's step-aside plan left it
+        between two moves: its return waits (returning would rebuild the deadlock the plan
+        is breaking, and the same first move would be made again)."""
+        return False

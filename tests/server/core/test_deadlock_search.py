@@ -91,3 +91,42 @@ def test_without_two_move_plans_the_same_deadlock_fails(  # type: ignore[no-unty
     rec = method.deadlock_log[0]
     assert rec.blocker == 1 and rec.waiters == (0,) and rec.need.size > 0
     assert rec.q[1] is not None and rec.owner.shape == p.table.owner.shape
+
+
+def test_between_the_two_moves_the_arm_does_not_return(  # type: ignore[no-untyped-def]
+    paper_cell, monkeypatch
+) -> None:
+    """While arm2 stands at the first pose of its two-move plan and arm1 still waits, arm2's
+    return to its put pose waits: the second move comes first (``Method.keeps_aside``)."""
+    monkeypatch.setattr(StepAsideSearch, "_axis_candidates", lambda self, arm, need: [])
+    monkeypatch.setattr(StepAsideSearch, "_toward_home", lambda self, arm, need: None)
+    monkeypatch.setattr(StepAsideSearch, "_sampled_pose", lambda self, arm, need: None)
+    monkeypatch.setattr(StepAsideSearch, "retreat", lambda self, b, w, n: None)
+    p, ic = parked(paper_cell)
+    kept: list[bool] = []
+    real = Allocation.keeps_aside
+
+    def watched(self, arm):  # type: ignore[no-untyped-def]
+        got = real(self, arm)
+        kept.append(got)
+        return got
+
+    monkeypatch.setattr(Allocation, "keeps_aside", watched)
+    ic.run(t_max=80.0)
+    assert "a" in ic.completed["arm1"]
+    moves = [c for c in ic.completed["arm2"] if ":step_aside:" in c or ":return:" in c]
+    first = moves.index(next(c for c in moves if ":step_aside:" in c))
+    assert ":step_aside:" in moves[first + 1], f"the second move comes next, not a return: {moves}"
+    assert True in kept, "the return was asked for between the two moves, and kept waiting"
+    assert kept[-1] is False, "once nobody waits the arm may return"
+    assert ic.invariant_failures == []
+
+
+def test_paper_seed_1040_no_longer_fails_in_a_deadlock(paper_cell) -> None:  # type: ignore[no-untyped-def]
+    """verify seed 1040 (allocation): arm1 made the first move of a two-move step-aside, went
+    straight back to its put pose, and repeated that six times until arm2's command failed."""
+    from cospace.server.harness.verify import verify_random
+
+    rep = verify_random(paper_cell.config, 1, 1040, method="allocation", cell=paper_cell)
+    assert rep.deadlock_failures == 0 and rep.failed_commands == 0
+    assert rep.collisions == 0 and rep.invariant_violations == 0 and rep.stalls == 0
