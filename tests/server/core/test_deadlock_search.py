@@ -102,7 +102,7 @@ def test_between_the_two_moves_the_arm_does_not_return(  # type: ignore[no-untyp
     monkeypatch.setattr(StepAsideSearch, "_toward_home", lambda self, arm, need: None)
     monkeypatch.setattr(StepAsideSearch, "_sampled_pose", lambda self, arm, need: None)
     monkeypatch.setattr(StepAsideSearch, "retreat", lambda self, b, w, n: None)
-    p, ic = parked(paper_cell)
+    _p, ic = parked(paper_cell)
     kept: list[bool] = []
     real = Allocation.keeps_aside
 
