@@ -79,6 +79,16 @@ class Peer:
                 if pred(msg):
                     return msg
 
+    async def since(
+        self, mark: int, pred: Callable[[Msg], bool], timeout: float = TIMEOUT_S
+    ) -> Msg:
+        """The first message matching ``pred`` from ``seen[mark]`` on, read already (while
+        waiting for a reply, say) or still to come."""
+        for msg in self.seen[mark:]:
+            if pred(msg):
+                return msg
+        return await self.until(pred, timeout)
+
     async def request(self, op: str, **fields: Any) -> Msg:
         rid = await self.send(op, **fields)
         return await self.until(lambda msg: msg.get("re") == rid)

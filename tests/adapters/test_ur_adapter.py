@@ -214,8 +214,10 @@ async def test_a_protective_stop_is_a_fault_and_fails_the_move(tmp_path: Path) -
         assert state["rc"] == 0
         refused = await peer.request("movePTPJointAbs", jointPoints=[float(v) for v in target])
         assert refused["code"] == "NOT_SV_ON_ERR", refused
+        mark = len(peer.seen)
         assert (await peer.request("clearAlarms"))["rc"] == 0
-        back = await peer.until(
+        back = await peer.since(  # it can come before the reply (read while waiting for it)
+            mark,
             lambda msg: msg.get("op") == "reportFault" and msg.get("active") is False,
             timeout=20.0,
         )

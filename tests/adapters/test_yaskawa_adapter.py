@@ -166,9 +166,11 @@ async def test_an_alarm_mid_motion_is_a_fault_with_code_and_text(rig: Rig) -> No
     assert "4315" in failed["reason"]
     alarms = await peer.request("getActiveAlarm")
     assert alarms["alarms"][0]["code"] == 4315
+    mark = len(peer.seen)
     assert (await peer.request("clearAlarms"))["rc"] == 0
     assert (await peer.request("servoON"))["rc"] == 0  # sent after the reset: goes after it
-    cleared = await peer.until(lambda msg: msg.get("op") == "reportFault")
+    # the reset's report can come before servoON's reply (read while waiting for it)
+    cleared = await peer.since(mark, lambda msg: msg.get("op") == "reportFault")
     assert not cleared["active"]
     await peer.until(lambda msg: msg.get("op") == "reportFeedback")
     await peer.until(lambda msg: msg.get("op") == "reportFeedback")
