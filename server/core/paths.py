@@ -436,7 +436,8 @@ def _check_limits_between(
 ) -> None:
     """Refuse a sampled straight tool line whose joints pass a limit between samples.
 
-    Only segments with a joint sampled within LIMIT_WATCH of a limit are looked at: each is cut
+    Only segments with a joint sampled within LIMIT_WATCH (plus the joint's own step over the
+    segment) of a limit are looked at: each is cut
     into LIMIT_SUBSAMPLES pieces, solved in closed form nearest the interpolation of its ends
     (by damped least squares for an arm without a closed form), and the joint curves' extrema
     between sub-samples are estimated by parabolas.  The controller solves the line every
@@ -444,7 +445,9 @@ def _check_limits_between(
     """
     lo, hi = kin.q_lower, kin.q_upper
     margin = np.minimum(q - lo, hi - q)
-    seg = np.flatnonzero((np.minimum(margin[:-1], margin[1:]) < LIMIT_WATCH).any(axis=1))
+    # a joint that moves fast over the segment may bend further between its samples
+    watch = LIMIT_WATCH + np.abs(q[1:] - q[:-1])
+    seg = np.flatnonzero((np.minimum(margin[:-1], margin[1:]) < watch).any(axis=1))
     if seg.size == 0:
         return
     n = LIMIT_SUBSAMPLES
