@@ -337,10 +337,16 @@ class Allocation(Method):
         return True
 
     def keeps_aside(self, arm: int) -> bool:
-        """True while ``arm`` has made the first move of a two-move step-aside and another arm
-        still waits: the second move comes at the next step-aside, not the return first
+        """True while ``arm`` has made the first move of a two-move step-aside, has nothing
+        queued and another arm still waits: the second move comes at the next step-aside (the
+        deadlock check sees the arm idle), not the return first
         (paper seed 1040 made the same first move six times, returning between, and failed)."""
         if self._search is None or arm not in self._search.next_move:
+            return False
+        if self.planner.arms[arm].queue:
+            # its application's next command is served by the return (a marker, a dwell): it
+            # waits in WAIT, where the deadlock check would not see it idle and the second move
+            # would never come
             return False
         return any(r.state == "WAIT" and r.index != arm for r in self.planner.arms)
 

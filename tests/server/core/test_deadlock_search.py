@@ -130,3 +130,22 @@ def test_paper_seed_1040_no_longer_fails_in_a_deadlock(paper_cell) -> None:  # t
     rep = verify_random(paper_cell.config, 1, 1040, method="allocation", cell=paper_cell)
     assert rep.deadlock_failures == 0 and rep.failed_commands == 0
     assert rep.collisions == 0 and rep.invariant_violations == 0 and rep.stalls == 0
+
+
+def test_an_arm_with_a_command_queued_is_not_kept_aside(paper_cell) -> None:  # type: ignore[no-untyped-def]
+    """Kept aside only with nothing queued: a queued marker or dwell is served by the return,
+    and an arm waiting in WAIT for it is not one the deadlock check finds idle."""
+    from cospace.protocol.commands import Dwell
+
+    p = Planner(paper_cell, Allocation())
+    p.feedback("arm1", q_at(paper_cell, "arm1", C11), 0.0)
+    p.feedback("arm2", q_at(paper_cell, "arm2", C21), 0.0)
+    method = p.method
+    assert isinstance(method, Allocation)
+    assert method.keeps_aside(1) is False  # no two-move plan
+    method.search.next_move[1] = q_at(paper_cell, "arm2", C22)
+    assert method.keeps_aside(1) is False  # nobody waits
+    p.arms[0].state = "WAIT"
+    assert method.keeps_aside(1) is True
+    p.arms[1].queue.append((Dwell("d", 0.5), 0.0))
+    assert method.keeps_aside(1) is False
