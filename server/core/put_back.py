@@ -10,8 +10,8 @@ last completed application motion, or where it was first seen (:attr:`ArmRecord.
   joint-space line to it, as soon as that whole line is free for it (reserved first, as every
   motion) and its end does not stand on what a waiting arm's next motion needs that the arm
   does not block already (a return never re-creates the deadlock its step-aside broke), and
-  not while the arm stands between the two moves of a two-move step-aside with another arm
-  still waiting (the second move comes first).  An
+  not while the arm stands between the two moves of a two-move step-aside with nothing queued
+  and another arm still waiting (the second move comes first).  An
   application motion queued before the return is released is planned from the displaced pose
   instead (no return first).
 - *No marker or dwell at a displaced pose*: a gripper command, a dwell or a task marker at the
