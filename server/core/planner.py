@@ -977,14 +977,7 @@ class Planner:
         and the method does not keep it aside between two moves (:meth:`Method.keeps_aside`);
         ``for_cmd``: the queued command it serves (a marker, gripper command or dwell), None
         for an arm with nothing queued.  Otherwise a served command waits (``Waiting``)."""
-        if self.method.keeps_aside(rec.index):
-            if for_cmd is not None:
-                if rec.state != "WAIT":
-                    self._set_state(rec, "blocked", out, now)
-                if not rec.head_waiting_reported:
-                    rec.head_waiting_reported = True
-                    why = "stepping aside in two moves: the second comes before the return"
-                    out.append(Notify(rec.name, Waiting(for_cmd, why, ())))
+        if self.method.keeps_aside(rec.index):  # never with a command queued (for_cmd None)
             return False
         sweep, blockers, exists = put_back.return_leg(self, rec)
         if not exists:
