@@ -29,10 +29,10 @@ class UrRig:
         self.cell = emulator.cell
 
 
-async def make_rig(tmp: Path, *extra: str) -> UrRig:
+async def make_rig(tmp: Path, *extra: str, watchdog_hz: float | None = None) -> UrRig:
     from cospace.adapters.ur.endpoint import UrEndpoint
 
-    emu = await start_emulator(tmp, *extra)
+    emu = await start_emulator(tmp, *extra, watchdog_hz=watchdog_hz)
     try:
         adapter = UrEndpoint(emu.cell, "arm1", speed=SPEED, port=0)
         await adapter.start()
@@ -190,7 +190,10 @@ async def test_stop_ends_the_move_failed_at_rest_and_drops_the_queue(rig: UrRig)
 async def test_a_protective_stop_is_a_fault_and_fails_the_move(tmp_path: Path) -> None:
     # injected by signal once the arm is moving (a sim time would race the rig's start on a
     # loaded host: the stop could come before the move is even requested)
-    r = await make_rig(tmp_path, "--protective-stop-on-signal", "arm1")
+    # the cell's 1 Hz watchdog is 250 ms of wall time at the rig's 4x: a host loaded enough to
+    # hold the adapter off that long had it stop the retried move (watchdog_stops 1); this test
+    # is not about the watchdog, so it gets the real cell's 1 s of wall time
+    r = await make_rig(tmp_path, "--protective-stop-on-signal", "arm1", watchdog_hz=1.0 / SPEED)
     try:
         peer = await Peer.connect(r.adapter.port)
         q0 = home(r).copy()

@@ -59,13 +59,23 @@ def free_hosts() -> tuple[str, str]:
 
 
 def rig_cell(
-    tmp: Path, hosts: tuple[str, str], extra: str = "", *, strip_watchdog: bool = False
+    tmp: Path,
+    hosts: tuple[str, str],
+    extra: str = "",
+    *,
+    strip_watchdog: bool = False,
+    watchdog_hz: float | None = None,
 ) -> Path:
     """ur_pair with its controllers at ``hosts`` and ephemeral-looking adapter ports
-    (``strip_watchdog``: without the arms' ``watchdog_register``)."""
+    (``strip_watchdog``: without the arms' ``watchdog_register``; ``watchdog_hz``: another
+    ``watchdog_min_hz``, in simulated time)."""
     text = cell_file("ur_pair").read_text(encoding="utf-8")
     if strip_watchdog:
         text = re.sub(r"^watchdog_(register|min_hz) = .*$", "", text, flags=re.M)
+    elif watchdog_hz is not None:
+        text = re.sub(
+            r"^watchdog_min_hz = .*$", f"watchdog_min_hz = {watchdog_hz!r}", text, flags=re.M
+        )
     text = text.replace('host = "127.0.0.1"', f'host = "{hosts[0]}"')
     text = text.replace('host = "127.0.0.2"', f'host = "{hosts[1]}"')
     text = re.sub(r"listen_port = \d+", "listen_port = 0", text)
@@ -134,8 +144,15 @@ class Emulator:
 
 
 async def start_emulator(
-    tmp: Path, *extra: str, cell_extra: str = "", strip_watchdog: bool = False
+    tmp: Path,
+    *extra: str,
+    cell_extra: str = "",
+    strip_watchdog: bool = False,
+    watchdog_hz: float | None = None,
 ) -> Emulator:
-    emu = Emulator(rig_cell(tmp, free_hosts(), cell_extra, strip_watchdog=strip_watchdog), *extra)
+    cell = rig_cell(
+        tmp, free_hosts(), cell_extra, strip_watchdog=strip_watchdog, watchdog_hz=watchdog_hz
+    )
+    emu = Emulator(cell, *extra)
     await asyncio.to_thread(emu.wait_ready)
     return emu
