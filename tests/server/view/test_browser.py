@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -148,9 +149,12 @@ def test_reservations_show_in_the_canvas_in_the_arms_colours(tmp_path: Path) -> 
         assert renderer.voxels["arm1"] > 0 and renderer.voxels["arm2"] > 0
         # Chromium's virtual time runs ahead of the websocket when the host is busy: a shot can
         # be taken before the page has every mesh the server sent (seen once beside the suite:
-        # arm1's boxes drawn, arm2's not yet).  The scene is static here, so a shot that lacks
-        # an arm's colour is taken again (at most three shots); the last one is judged.
-        for _attempt in range(3):
+        # arm1's boxes drawn, arm2's not yet; and once, in a fresh-clone CI run, in all three
+        # shots).  The scene is static here, so a shot that lacks an arm's colour is taken
+        # again (at most five shots, a second apart); the last one is judged.
+        for attempt in range(5):
+            if attempt:
+                time.sleep(1.0)
             b = screenshot(url, tmp_path / "with.png")
             assert a.shape == b.shape == (WINDOW[1], WINDOW[0], 3)
             counts, inside = _arm_pixels(a, b)
