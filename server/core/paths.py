@@ -437,10 +437,10 @@ def _check_limits_between(
     """Refuse a sampled straight tool line whose joints pass a limit between samples.
 
     Only segments with a joint sampled within LIMIT_WATCH (plus the joint's own step over the
-    segment) of a limit are looked at: each is cut
-    into LIMIT_SUBSAMPLES pieces, solved in closed form nearest the interpolation of its ends
-    (by damped least squares for an arm without a closed form), and the joint curves' extrema
-    between sub-samples are estimated by parabolas.  The controller solves the line every
+    segment) of a limit are looked at: each is cut into LIMIT_SUBSAMPLES pieces, solved in
+    closed form nearest the interpolation of its ends (by damped least squares for an arm
+    without a closed form), and the joint curves' extrema between sub-samples are estimated by
+    parabolas.  The controller solves the line every
     sampling period, so a line that leaves the limits anywhere is one it cannot follow.
     """
     lo, hi = kin.q_lower, kin.q_upper
@@ -477,7 +477,7 @@ def _check_limits_between(
     if excess[worst] <= LIMIT_TOLERANCE:
         return
     r, k, j = (int(x) for x in worst)
-    s_at = float(s[seg[r]] + k / n * (s[seg[r] + 1] - s[seg[r]]))
+    s_at = float(sm[r * (n + 1) + k])
     side = hi[j] if rows[r, k, j] > 0.5 * (lo[j] + hi[j]) else lo[j]
     raise PathError(
         f"the straight tool line passes joint {j + 1}'s limit ({math.degrees(float(side)):+.2f}"
